@@ -1,0 +1,16 @@
+//! d3d-core: what every algorithm and environment of d3d shares, with no native dependency.
+//!
+//! - [`env`]: the [`Env`] trait (Gymnasium semantics: `reset(seed)`, `step(action)` with
+//!   `terminated` / `truncated`) and [`VecEnv`], N envs stepped together across threads.
+//! - [`drop`]: the RDMDP frame-drop wrapper of the D3D paper, eq. (1)-(2).
+//! - [`dataset`]: offline datasets in memory, D4RL layout, split into episodes.
+//! - [`scores`]: D4RL normalized scores (d4rl/infos.py reference min/max).
+
+pub mod dataset;
+pub mod drop;
+pub mod env;
+pub mod scores;
+
+
+
+pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};

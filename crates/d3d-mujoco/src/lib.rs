@@ -1,0 +1,88 @@
+//! d3d-mujoco: MuJoCo tasks named by their Gymnasium IDs, with Gymnasium's observations,
+//! rewards, `terminated`/`truncated` and time limits (gymnasium 1.4.0, gymnasium-robotics 1.4.2,
+//! MuJoCo 3.17.0), plus `set_state`/`get_state` for replay and parity checks.
+//!
+//! - [`sim`]: the shared MuJoCo core (Gymnasium's `MujocoEnv`).
+//! - [`locomotion`]: Hopper, Walker2d, HalfCheetah, Ant (v4 and v5).
+//! - [`adroit`]: AdroitHandDoor/Pen/Relocate/Hammer-v1.
+
+pub mod adroit;
+pub mod locomotion;
+pub mod sim;
+
+use std::collections::BTreeMap;
+
+use d3d_core::{Env, EnvError, VecEnv};
+
+/// A full simulator state as Gymnasium's `set_state` takes it, plus whatever else fixes an
+/// episode (Adroit: the goal / target / object placement), keyed by gymnasium-robotics' names.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct EnvState {
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, Vec<f64>>,
+}
+
+/// A MuJoCo task: an [`Env`] whose state can be read and set.
+pub trait MujocoTask: Env {
+    fn get_state(&self) -> EnvState;
+    /// Sets the state as Gymnasium's `set_state` does (then `mj_forward`); returns the
+    /// observation of that state. Does not touch the time-limit counter.
+    fn set_state(&mut self, state: &EnvState) -> Result<Vec<f64>, EnvError>;
+}
+
+/// Options of `gymnasium.make` that change a task (only those d3d needs).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvOptions {
+    /// Ant: include the 84 clipped contact forces in the observation (v4: 27 → 111 dims, as
+    /// D4RL's ant data; v5: 105 dims, Gymnasium's v5 default is `true`).
+    pub use_contact_forces: Option<bool>,
+}
+
+/// Every task ID `make` knows.
+pub const ENV_IDS: &[&str] = &[
+    "Hopper-v4",
+    "Walker2d-v4",
+    "HalfCheetah-v4",
+    "Ant-v4",
+    "Hopper-v5",
+    "Walker2d-v5",
+    "HalfCheetah-v5",
+    "Ant-v5",
+    "AdroitHandDoor-v1",
+    "AdroitHandPen-v1",
+    "AdroitHandRelocate-v1",
+    "AdroitHandHammer-v1",
+];
+
+/// Builds the task with Gymnasium ID `id`.
+pub fn make(id: &str, opts: &EnvOptions) -> Result<Box<dyn MujocoTask>, EnvError> {
+    if let Some(task) = locomotion::make(id, opts)? {
+        return Ok(task);
+    }
+    if let Some(task) = adroit::make(id, opts)? {
+        return Ok(task);
+    }
+    Err(EnvError::UnknownId {
+        id: id.to_string(),
+        known: ENV_IDS.join(", "),
+    })
+}
+
+/// `n` copies of a task, stepped together across threads.
+pub fn make_vec(
+    id: &str,
+    n: usize,
+    opts: &EnvOptions,
+) -> Result<VecEnv<Box<dyn MujocoTask>>, EnvError> {
+    let envs = (0..n).map(|_| make(id, opts)).collect::<Result<Vec<_>, _>>()?;
+    VecEnv::new(envs)
+}
+
+/// Observation/action dims of a task without stepping it.
+pub fn dims(id: &str, opts: &EnvOptions) -> Result<(usize, usize), EnvError> {
+    let task = make(id, opts)?;
+    let spec = task.spec();
+    Ok((spec.obs_dim, spec.act_dim))
+}

@@ -1,0 +1,101 @@
+#!/usr/bin/env bash
+# Fetch the native pieces d3d builds against into .deps/ (ignored by git), from the package
+# registries only. Idempotent: a second run finds everything in place and does nothing.
+# Recipes: ../shared/design/native-deps.md.
+#
+#   .deps/mujoco/lib/libmujoco.so(.3.17.0)   MuJoCo 3.17.0 from the PyPI wheel mujoco==3.17.0
+#   .deps/assets/{gymnasium,gymnasium_robotics}/...  model XMLs from gymnasium==1.4.0 and
+#                                            gymnasium-robotics==1.4.2 (MIT / Apache-2.0)
+#   .deps/torch/venv                         libtorch from torch==2.13.0 (for tch 0.26; the D3D crates)
+#   libhdf5-dev                              Debian package, for hdf5-metno
+#
+# Usage: scripts/deps.sh [build|test]   (test also makes .deps/pyref, the Python reference
+#                                       Gymnasium + minari used only by tests)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+DEPS=$ROOT/.deps
+WHEELS=$DEPS/wheels
+mkdir -p "$DEPS" "$WHEELS"
+what=${1:-build}
+PY=${PYTHON:-python3}
+
+log() { printf '[deps] %s\n' "$*" >&2; }
+
+fetch_wheel() { # name==version -> path of the wheel
+    local spec=$1 name=${1%%==*}
+    local norm=${name//-/_}
+    local found
+    found=$(ls "$WHEELS"/"$norm"-"${spec##*==}"-*.whl 2>/dev/null | head -n1 || true)
+    if [ -z "$found" ]; then
+        log "downloading $spec"
+        "$PY" -m pip download -q --no-deps --only-binary=:all: \
+            --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform any \
+            --python-version 3.12 -d "$WHEELS" "$spec" >&2
+        found=$(ls "$WHEELS"/"$norm"-"${spec##*==}"-*.whl | head -n1)
+    fi
+    printf '%s\n' "$found"
+}
+
+# --- Debian: libhdf5-dev -------------------------------------------------------------------
+if ! dpkg -s libhdf5-dev >/dev/null 2>&1; then
+    log "installing libhdf5-dev (Debian)"
+    if [ "$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi
+    $SUDO apt-get update -qq >&2
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >&2
+fi
+
+# --- MuJoCo 3.17.0 -------------------------------------------------------------------------
+MJ=$DEPS/mujoco/lib
+if [ ! -e "$MJ/libmujoco.so" ]; then
+    whl=$(fetch_wheel mujoco==3.17.0)
+    mkdir -p "$MJ"
+    unzip -q -o -j "$whl" 'mujoco/libmujoco.so.3.17.0' -d "$MJ"
+    ln -sf libmujoco.so.3.17.0 "$MJ/libmujoco.so"
+    log "libmujoco 3.17.0 in $MJ"
+fi
+
+# --- model XMLs -----------------------------------------------------------------------------
+A=$DEPS/assets
+if [ ! -e "$A/gymnasium/hopper.xml" ]; then
+    whl=$(fetch_wheel gymnasium==1.4.0)
+    tmp=$(mktemp -d)
+    unzip -q -o "$whl" 'gymnasium/envs/mujoco/assets/*' -d "$tmp"
+    mkdir -p "$A/gymnasium"
+    cp -r "$tmp"/gymnasium/envs/mujoco/assets/. "$A/gymnasium/"
+    rm -rf "$tmp"
+    log "gymnasium assets in $A/gymnasium"
+fi
+if [ ! -e "$A/gymnasium_robotics/adroit_hand/adroit_door.xml" ]; then
+    whl=$(fetch_wheel gymnasium-robotics==1.4.2)
+    tmp=$(mktemp -d)
+    unzip -q -o "$whl" 'gymnasium_robotics/envs/assets/adroit_hand/*' -d "$tmp"
+    mkdir -p "$A/gymnasium_robotics"
+    cp -r "$tmp"/gymnasium_robotics/envs/assets/adroit_hand "$A/gymnasium_robotics/"
+    rm -rf "$tmp"
+    log "gymnasium-robotics adroit assets in $A/gymnasium_robotics"
+fi
+
+# --- libtorch from torch==2.13.0 (light CPU install) -----------------------------------------
+TV=$DEPS/torch/venv
+if [ ! -e "$TV/.done" ]; then
+    log "installing torch==2.13.0 (libtorch for tch 0.26) into $TV"
+    rm -rf "$TV"
+    "$PY" -m venv "$TV"
+    "$TV/bin/pip" install -q --no-deps torch==2.13.0 nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85 >&2
+    touch "$TV/.done"
+fi
+
+# --- test-only Python reference (never used by the product) ----------------------------------
+if [ "$what" = test ]; then
+    RV=$DEPS/pyref
+    if [ ! -e "$RV/.done" ]; then
+        log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py) into $RV"
+        rm -rf "$RV"
+        "$PY" -m venv "$RV"
+        "$RV/bin/pip" install -q gymnasium==1.4.0 gymnasium-robotics==1.4.2 mujoco==3.17.0 \
+            h5py minari numpy >&2
+        touch "$RV/.done"
+    fi
+fi
+log "ok"
