@@ -9,8 +9,10 @@
 pub mod dataset;
 pub mod drop;
 pub mod env;
+pub mod eval;
 pub mod scores;
 
-
-
+pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
 pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};
+pub use eval::{mean_ci, run_episodes, Agent, EpisodeResult, HoldLast, MeanCi, RandomAgent};
+pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};

@@ -1,0 +1,74 @@
+//! `d3d`: decision-making under random frame dropping (the D3D paper,
+//! ../shared/papers/d3d-paper.txt). This binary is the user's entry point: it replays states
+//! against the simulator, rolls agents out under the RDMDP frame-drop protocol (eq. 1-2),
+//! inspects offline datasets and benchmarks the environments.
+//!
+//! Errors: every failure ends in one line on stderr (`d3d: error: ...`) naming the file or flag
+//! and the problem, with exit code 2 (clap's usage errors also exit 2).
+
+mod bench;
+mod dataset;
+mod replay;
+mod out;
+mod rollout;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// d3d: decision-making under random frame dropping (RDMDP), after the D3D paper.
+///
+/// Environments are named by their Gymnasium IDs (Hopper-v4, Walker2d-v4, HalfCheetah-v4,
+/// Ant-v4, their v5 versions, AdroitHandDoor/Pen/Relocate/Hammer-v1) and behave as Gymnasium's.
+#[derive(Parser)]
+#[command(name = "d3d", version, about, long_about = None, propagate_version = true)]
+#[command(after_help = "Examples:\n  \
+    d3d envs\n  \
+    d3d rollout --env Hopper-v4 --drop-rates 0,0.4,0.8 --episodes 5\n  \
+    d3d replay --env Hopper-v4 --input state.json\n  \
+    d3d dataset info hopper-medium-v2.hdf5 --env Hopper-v4 --json\n  \
+    d3d bench env")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the environments with their observation/action dims and time limits.
+    Envs(rollout::EnvsArgs),
+    /// Set a state as Gymnasium's set_state does, step actions, print JSON lines (parity checks).
+    Replay(replay::ReplayArgs),
+    /// Roll a simple policy out under frame drops and summarise returns and drop statistics.
+    Rollout(rollout::RolloutArgs),
+    /// Inspect offline datasets (D4RL HDF5 files, Minari dataset folders).
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
+    /// Benchmarks (environment steps per second on 1 and 2 threads).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Envs(a) => rollout::envs(&a),
+        Command::Replay(a) => replay::run(&a),
+        Command::Rollout(a) => rollout::run(&a),
+        Command::Dataset(c) => dataset::run(&c),
+        Command::Bench(c) => bench::run(&c),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("d3d: error: {}", one_line(&e));
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.
+fn one_line(e: &anyhow::Error) -> String {
+    let text = format!("{e:#}");
+    text.split_whitespace().collect::<Vec<_>>().join(" ")
+}
