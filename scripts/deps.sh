@@ -41,8 +41,13 @@ fetch_wheel() { # name==version -> path of the wheel
 if ! dpkg -s libhdf5-dev >/dev/null 2>&1; then
     log "installing libhdf5-dev (Debian)"
     if [ "$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi
-    $SUDO apt-get update -qq >&2
-    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >&2
+    aptlog=$DEPS/apt.log
+    if ! { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+            $SUDO apt-get install -y -qq libhdf5-dev pkg-config; } >"$aptlog" 2>&1; then
+        tail -n 20 "$aptlog" >&2
+        log "apt-get install libhdf5-dev failed (log: $aptlog)"
+        exit 1
+    fi
 fi
 
 # --- MuJoCo 3.17.0 -------------------------------------------------------------------------
@@ -84,6 +89,11 @@ if [ ! -e "$TV/.done" ]; then
     "$PY" -m venv "$TV"
     "$TV/bin/pip" install -q --no-deps torch==2.13.0 nvidia-cuda-runtime==13.0.96 nvidia-cuda-cupti==13.0.85 >&2
     touch "$TV/.done"
+fi
+# a stable path for LIBTORCH (tch's build) and the binaries' rpath
+if [ ! -e "$DEPS/libtorch/lib/libtorch_cpu.so" ]; then
+    site=$("$TV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+    ln -sfn "$site/torch" "$DEPS/libtorch"
 fi
 
 # --- test-only Python reference (never used by the product) ----------------------------------

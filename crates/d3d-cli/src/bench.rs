@@ -58,8 +58,8 @@ fn env_bench(args: &EnvBenchArgs) -> Result<()> {
             .num_threads(threads)
             .build()
             .context("--threads")?;
-        let mut venv = d3d_mujoco::make_vec(&args.env, threads, &EnvOptions::default())
-            .context("--env")?;
+        let mut venv =
+            d3d_mujoco::make_vec(&args.env, threads, &EnvOptions::default()).context("--env")?;
         let seeds: Vec<Option<u64>> = (0..threads as u64).map(Some).collect();
         let row = pool.install(|| -> Result<EnvBenchRow> {
             venv.reset(&seeds)?;
@@ -94,8 +94,14 @@ fn env_bench(args: &EnvBenchArgs) -> Result<()> {
             serde_json::json!({ "env": args.env, "mujoco": "3.17.0", "results": rows })
         );
     } else {
-        println!("{} (MuJoCo 3.17.0, random actions, one env per thread)", args.env);
-        println!("{:>8} {:>12} {:>10} {:>14}", "threads", "env steps", "seconds", "steps/s");
+        println!(
+            "{} (MuJoCo 3.17.0, random actions, one env per thread)",
+            args.env
+        );
+        println!(
+            "{:>8} {:>12} {:>10} {:>14}",
+            "threads", "env steps", "seconds", "steps/s"
+        );
         for r in &rows {
             println!(
                 "{:>8} {:>12} {:>10.2} {:>14.0}",

@@ -55,7 +55,12 @@ fn check_dims(env: &str, path: &str, obs_dim: usize, act_dim: usize) -> Result<(
 fn info(args: &InfoArgs) -> Result<()> {
     let info = d3d_data::info(&args.path, args.env.as_deref())?;
     if let Some(env) = &args.env {
-        check_dims(env, &args.path.display().to_string(), info.obs_dim, info.act_dim)?;
+        check_dims(
+            env,
+            &args.path.display().to_string(),
+            info.obs_dim,
+            info.act_dim,
+        )?;
     }
     if args.json {
         println!("{}", serde_json::to_string(&info)?);

@@ -8,8 +8,8 @@
 
 mod bench;
 mod dataset;
-mod replay;
 mod out;
+mod replay;
 mod rollout;
 
 use std::process::ExitCode;

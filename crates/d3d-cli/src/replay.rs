@@ -51,7 +51,10 @@ fn parse_input(text: &str) -> Result<ReplayInput> {
     let Value::Object(mut map) = value else {
         bail!("expected a JSON object with qpos, qvel and actions");
     };
-    let mut take = |key: &str| map.remove(key).with_context(|| format!("missing key `{key}`"));
+    let mut take = |key: &str| {
+        map.remove(key)
+            .with_context(|| format!("missing key `{key}`"))
+    };
     let qpos = numbers("qpos", &take("qpos")?)?;
     let qvel = numbers("qvel", &take("qvel")?)?;
     let actions_v = take("actions")?;
@@ -128,8 +131,10 @@ mod tests {
 
     #[test]
     fn parses_state_actions_and_extras() {
-        let r = parse_input(r#"{"qpos":[1,2],"qvel":[3],"actions":[[0.5],[1]],"desired_orien":[0,1,0]}"#)
-            .expect("valid");
+        let r = parse_input(
+            r#"{"qpos":[1,2],"qvel":[3],"actions":[[0.5],[1]],"desired_orien":[0,1,0]}"#,
+        )
+        .expect("valid");
         assert_eq!(r.state.qpos, vec![1.0, 2.0]);
         assert_eq!(r.actions, vec![vec![0.5f32], vec![1.0]]);
         assert_eq!(r.state.extra["desired_orien"], vec![0.0, 1.0, 0.0]);
@@ -137,7 +142,9 @@ mod tests {
 
     #[test]
     fn reports_missing_and_bad_keys() {
-        let e = parse_input(r#"{"qpos":[1],"actions":[]}"#).err().map(|e| format!("{e:#}"));
+        let e = parse_input(r#"{"qpos":[1],"actions":[]}"#)
+            .err()
+            .map(|e| format!("{e:#}"));
         assert!(e.is_some_and(|e| e.contains("missing key `qvel`")));
         let e = parse_input(r#"{"qpos":[1],"qvel":["x"],"actions":[]}"#)
             .err()

@@ -22,7 +22,10 @@ pub struct EnvsArgs {
 
 pub fn envs(args: &EnvsArgs) -> Result<()> {
     if !args.json {
-        println!("{:<24} {:>7} {:>7} {:>10}", "env", "obs_dim", "act_dim", "time_limit");
+        println!(
+            "{:<24} {:>7} {:>7} {:>10}",
+            "env", "obs_dim", "act_dim", "time_limit"
+        );
     }
     for id in d3d_mujoco::ENV_IDS {
         let env = d3d_mujoco::make(id, &EnvOptions::default())?;
@@ -30,7 +33,10 @@ pub fn envs(args: &EnvsArgs) -> Result<()> {
         if args.json {
             println!("{}", serde_json::to_string(s)?);
         } else {
-            println!("{:<24} {:>7} {:>7} {:>10}", s.id, s.obs_dim, s.act_dim, s.max_episode_steps);
+            println!(
+                "{:<24} {:>7} {:>7} {:>10}",
+                s.id, s.obs_dim, s.act_dim, s.max_episode_steps
+            );
         }
     }
     Ok(())
@@ -153,7 +159,13 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
             .iter()
             .map(|_| {
                 let env = d3d_mujoco::make(&args.env, &opts)?;
-                Ok(FrameDrop::new(env, DropConfig { model: model.clone(), seed: args.seed })?)
+                Ok(FrameDrop::new(
+                    env,
+                    DropConfig {
+                        model: model.clone(),
+                        seed: args.seed,
+                    },
+                )?)
             })
             .collect::<Result<_>>()?;
         let mut agent: Box<dyn Agent> = match args.policy {
@@ -178,7 +190,11 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
             normalized_mean: n.map(|m| m.mean),
             normalized_ci95: n.map(|m| m.ci95),
             drop_fraction: dropped as f64 / steps.max(1) as f64,
-            longest_dropped_run: episodes.iter().map(|e| e.drops.longest_dropped_run).max().unwrap_or(0),
+            longest_dropped_run: episodes
+                .iter()
+                .map(|e| e.drops.longest_dropped_run)
+                .max()
+                .unwrap_or(0),
             episodes,
         });
     }

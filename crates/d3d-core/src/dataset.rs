@@ -83,7 +83,11 @@ impl Array {
         if expected != self.data.len() {
             return Err(DatasetError::Shape {
                 key: key.to_string(),
-                message: format!("shape {:?} needs {expected} values, got {}", self.shape, self.data.len()),
+                message: format!(
+                    "shape {:?} needs {expected} values, got {}",
+                    self.shape,
+                    self.data.len()
+                ),
             });
         }
         Ok(())
@@ -267,7 +271,10 @@ impl Dataset {
             if values.len() % dim != 0 {
                 return Err(DatasetError::Shape {
                     key: key.to_string(),
-                    message: format!("{} values is not a whole number of rows of {dim}", values.len()),
+                    message: format!(
+                        "{} values is not a whole number of rows of {dim}",
+                        values.len()
+                    ),
                 });
             }
             check_rows(key, values.len() / dim, n)?;
@@ -296,12 +303,22 @@ impl Dataset {
             let terminated = flag(&self.terminals, i);
             let truncated = flag(&self.timeouts, i);
             if terminated || truncated {
-                out.push(Episode { start, end: i + 1, terminated, truncated });
+                out.push(Episode {
+                    start,
+                    end: i + 1,
+                    terminated,
+                    truncated,
+                });
                 start = i + 1;
             }
         }
         if start < self.len() {
-            out.push(Episode { start, end: self.len(), terminated: false, truncated: true });
+            out.push(Episode {
+                start,
+                end: self.len(),
+                terminated: false,
+                truncated: true,
+            });
         }
         out
     }
@@ -310,7 +327,12 @@ impl Dataset {
     pub fn episode_returns(&self) -> Vec<f64> {
         self.episodes()
             .iter()
-            .map(|e| self.rewards[e.start..e.end].iter().map(|&r| f64::from(r)).sum())
+            .map(|e| {
+                self.rewards[e.start..e.end]
+                    .iter()
+                    .map(|&r| f64::from(r))
+                    .sum()
+            })
             .collect()
     }
 
@@ -393,13 +415,31 @@ mod tests {
         assert_eq!(
             eps,
             vec![
-                Episode { start: 0, end: 2, terminated: true, truncated: false },
-                Episode { start: 2, end: 4, terminated: false, truncated: true },
-                Episode { start: 4, end: 5, terminated: false, truncated: true },
+                Episode {
+                    start: 0,
+                    end: 2,
+                    terminated: true,
+                    truncated: false
+                },
+                Episode {
+                    start: 2,
+                    end: 4,
+                    terminated: false,
+                    truncated: true
+                },
+                Episode {
+                    start: 4,
+                    end: 5,
+                    terminated: false,
+                    truncated: true
+                },
             ]
         );
         let s = d.stats();
-        assert_eq!((s.transitions, s.episodes, s.obs_dim, s.act_dim), (5, 3, 2, 1));
+        assert_eq!(
+            (s.transitions, s.episodes, s.obs_dim, s.act_dim),
+            (5, 3, 2, 1)
+        );
         // returns 3, 7, 10: mean 20/3, population std sqrt(((11/3)^2 + (1/3)^2 + (10/3)^2) / 3)
         assert!((s.return_mean - 20.0 / 3.0).abs() < 1e-12);
         let std = ((121.0 + 1.0 + 100.0) / 27.0f64).sqrt();
@@ -427,7 +467,10 @@ mod tests {
         assert_eq!(e.to_string(), "`observations` row 3 is not finite (NaN)");
         let mut d = small();
         d.rewards[2] = f32::INFINITY;
-        assert!(matches!(d.validate(), Err(DatasetError::NonFinite { row: 2, .. })));
+        assert!(matches!(
+            d.validate(),
+            Err(DatasetError::NonFinite { row: 2, .. })
+        ));
         let mut d = small();
         d.next_observations = Some(vec![0.0; 9]);
         assert!(matches!(d.validate(), Err(DatasetError::Shape { .. })));
@@ -436,14 +479,23 @@ mod tests {
             "qpos".into(),
             Array::new(vec![4, 2], ArrayData::F64(vec![0.0; 8])).expect("array"),
         );
-        assert!(d.validate().expect_err("rows").to_string().contains("`infos/qpos` has 4 rows"));
+        assert!(d
+            .validate()
+            .expect_err("rows")
+            .to_string()
+            .contains("`infos/qpos` has 4 rows"));
         assert!(Array::new(vec![3, 2], ArrayData::F32(vec![0.0; 5])).is_err());
         assert_eq!(Dataset::default().validate(), Err(DatasetError::Empty));
     }
 
     #[test]
     fn empty_stats_are_nan() {
-        let s = Dataset { obs_dim: 1, act_dim: 1, ..Dataset::default() }.stats();
+        let s = Dataset {
+            obs_dim: 1,
+            act_dim: 1,
+            ..Dataset::default()
+        }
+        .stats();
         assert_eq!(s.episodes, 0);
         assert!(s.return_mean.is_nan() && s.return_std.is_nan());
     }

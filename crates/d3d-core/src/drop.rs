@@ -158,7 +158,9 @@ impl DropProcess {
 
 /// SplitMix64-style mix of the drop seed and an episode seed.
 fn mix(a: u64, b: u64) -> u64 {
-    let mut z = a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x6A09_E667_F3BC_C909);
+    let mut z = a ^ b
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0x6A09_E667_F3BC_C909);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -371,8 +373,11 @@ mod tests {
     #[test]
     fn bernoulli_fraction_within_3_sigma() {
         for rate in [0.2, 0.5, 0.8] {
-            let mut w = FrameDrop::new(ToyEnv::new(1000, 0.0), config(DropModel::bernoulli(rate), 7))
-                .expect("valid");
+            let mut w = FrameDrop::new(
+                ToyEnv::new(1000, 0.0),
+                config(DropModel::bernoulli(rate), 7),
+            )
+            .expect("valid");
             let (mut steps, mut dropped) = (0usize, 0usize);
             let mut ep = 0;
             while steps < 100_000 {
@@ -383,15 +388,21 @@ mod tests {
             }
             let frac = dropped as f64 / steps as f64;
             let sigma = (rate * (1.0 - rate) / steps as f64).sqrt();
-            assert!((frac - rate).abs() < 3.0 * sigma, "rate {rate}: {frac} (σ {sigma})");
+            assert!(
+                (frac - rate).abs() < 3.0 * sigma,
+                "rate {rate}: {frac} (σ {sigma})"
+            );
         }
     }
 
     #[test]
     fn rewards_are_conserved_on_every_episode() {
         for rate in [0.0, 0.3, 0.8, 0.95] {
-            let mut w = FrameDrop::new(ToyEnv::new(300, 0.01), config(DropModel::bernoulli(rate), 3))
-                .expect("valid");
+            let mut w = FrameDrop::new(
+                ToyEnv::new(300, 0.01),
+                config(DropModel::bernoulli(rate), 3),
+            )
+            .expect("valid");
             for ep in 0..200 {
                 let (flags, s, delivered) = run_episode(&mut w, ep, 0.5);
                 assert!((delivered + s.pending_reward - s.true_return).abs() < 1e-9);
@@ -485,20 +496,43 @@ mod tests {
     fn gilbert_elliott_burst_length_and_rate() {
         for (rate, l) in [(0.5, 4.0), (0.3, 10.0), (0.8, 8.0), (0.2, 1.5)] {
             let (mean, frac) = burst_lengths(rate, l, 100_000);
-            assert!((mean - l).abs() < 0.1 * l, "μ {rate} L {l}: mean burst {mean}");
-            assert!((frac - rate).abs() < 0.1 * rate, "μ {rate} L {l}: rate {frac}");
+            assert!(
+                (mean - l).abs() < 0.1 * l,
+                "μ {rate} L {l}: mean burst {mean}"
+            );
+            assert!(
+                (frac - rate).abs() < 0.1 * rate,
+                "μ {rate} L {l}: rate {frac}"
+            );
         }
     }
 
     #[test]
     fn bad_parameters_are_rejected() {
         for rate in [-0.1, 1.0, 1.5, f64::NAN] {
-            let err = DropModel::bernoulli(rate).validate().map_err(|e| e.to_string());
+            let err = DropModel::bernoulli(rate)
+                .validate()
+                .map_err(|e| e.to_string());
             assert!(err.is_err_and(|e| e.contains("drop rate")), "{rate}");
         }
-        assert!(DropModel::GilbertElliott { rate: 0.8, mean_burst: 2.0 }.validate().is_err());
-        assert!(DropModel::GilbertElliott { rate: 0.5, mean_burst: 0.5 }.validate().is_err());
-        assert!(DropModel::GilbertElliott { rate: 0.8, mean_burst: 4.0 }.validate().is_ok());
+        assert!(DropModel::GilbertElliott {
+            rate: 0.8,
+            mean_burst: 2.0
+        }
+        .validate()
+        .is_err());
+        assert!(DropModel::GilbertElliott {
+            rate: 0.5,
+            mean_burst: 0.5
+        }
+        .validate()
+        .is_err());
+        assert!(DropModel::GilbertElliott {
+            rate: 0.8,
+            mean_burst: 4.0
+        }
+        .validate()
+        .is_ok());
         assert!(FrameDrop::new(ToyEnv::new(5, 0.0), config(DropModel::bernoulli(1.0), 0)).is_err());
     }
 

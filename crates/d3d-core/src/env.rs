@@ -122,7 +122,9 @@ impl<E: Env> VecEnv<E> {
     /// All envs must share one spec (the same task).
     pub fn new(envs: Vec<E>) -> Result<Self, EnvError> {
         if envs.is_empty() {
-            return Err(EnvError::Invalid("a vectorized env needs at least one env".into()));
+            return Err(EnvError::Invalid(
+                "a vectorized env needs at least one env".into(),
+            ));
         }
         let first = envs[0].spec().id.clone();
         if let Some(other) = envs.iter().find(|e| e.spec().id != first) {

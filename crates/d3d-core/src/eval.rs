@@ -211,7 +211,10 @@ pub struct MeanCi {
 pub fn mean_ci(xs: &[f64]) -> MeanCi {
     let n = xs.len();
     if n == 0 {
-        return MeanCi { mean: f64::NAN, ci95: f64::NAN };
+        return MeanCi {
+            mean: f64::NAN,
+            ci95: f64::NAN,
+        };
     }
     let mean = xs.iter().sum::<f64>() / n as f64;
     if n < 2 {
@@ -227,9 +230,9 @@ pub fn mean_ci(xs: &[f64]) -> MeanCi {
 /// Two-sided 95% quantile of Student's t with `df` degrees of freedom.
 fn t95(df: usize) -> f64 {
     const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
-        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060,
-        2.056, 2.052, 2.048, 2.045, 2.042,
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
     ];
     match df {
         0 => f64::NAN,
@@ -249,7 +252,10 @@ mod tests {
         // scipy.stats.t.ppf(0.975, 4) = 2.7764; sample std of 1..5 = 1.5811
         let m = mean_ci(&[1.0, 2.0, 3.0, 4.0, 5.0]);
         assert!((m.mean - 3.0).abs() < 1e-12);
-        assert!((m.ci95 - 2.776 * 1.5811388 / 5f64.sqrt()).abs() < 1e-3, "{m:?}");
+        assert!(
+            (m.ci95 - 2.776 * 1.5811388 / 5f64.sqrt()).abs() < 1e-3,
+            "{m:?}"
+        );
         assert_eq!(mean_ci(&[2.0]).ci95, 0.0);
     }
 
@@ -280,7 +286,12 @@ mod tests {
         for o in [Some(vec![1.0]), None, None, Some(vec![4.0]), None] {
             h.act(&[o], &[0.0], &[true]).expect("act");
         }
-        let got: Vec<f64> = h.inner.seen.iter().map(|s| s[0].as_ref().map_or(-1.0, |v| v[0])).collect();
+        let got: Vec<f64> = h
+            .inner
+            .seen
+            .iter()
+            .map(|s| s[0].as_ref().map_or(-1.0, |v| v[0]))
+            .collect();
         assert_eq!(got, [1.0, 1.0, 1.0, 4.0, 4.0]);
     }
 }

@@ -1,10 +1,10 @@
 //! d3d-core: what every algorithm and environment of d3d shares, with no native dependency.
 //!
-//! - [`env`]: the [`Env`] trait (Gymnasium semantics: `reset(seed)`, `step(action)` with
+//! - [`env`] — the [`Env`] trait (Gymnasium semantics: `reset(seed)`, `step(action)` with
 //!   `terminated` / `truncated`) and [`VecEnv`], N envs stepped together across threads.
-//! - [`drop`]: the RDMDP frame-drop wrapper of the D3D paper, eq. (1)-(2).
-//! - [`dataset`]: offline datasets in memory, D4RL layout, split into episodes.
-//! - [`scores`]: D4RL normalized scores (d4rl/infos.py reference min/max).
+//! - [`drop`] — the RDMDP frame-drop wrapper of the D3D paper, eq. (1)-(2).
+//! - [`dataset`] — offline datasets in memory, D4RL layout, split into episodes.
+//! - [`scores`] — D4RL normalized scores (d4rl/infos.py reference min/max).
 
 pub mod dataset;
 pub mod drop;
@@ -13,6 +13,6 @@ pub mod eval;
 pub mod scores;
 
 pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
+pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};
 pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};
 pub use eval::{mean_ci, run_episodes, Agent, EpisodeResult, HoldLast, MeanCi, RandomAgent};
-pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};

@@ -12,14 +12,70 @@ pub struct ScoreRef {
 }
 
 const REFS: &[(&str, ScoreRef)] = &[
-    ("Hopper", ScoreRef { name: "hopper", min: -20.272305, max: 3234.3 }),
-    ("Walker2d", ScoreRef { name: "walker2d", min: 1.629008, max: 4592.3 }),
-    ("HalfCheetah", ScoreRef { name: "halfcheetah", min: -280.178953, max: 12135.0 }),
-    ("Ant", ScoreRef { name: "ant", min: -325.6, max: 3879.7 }),
-    ("AdroitHandPen", ScoreRef { name: "pen", min: 96.262799, max: 3076.8331 }),
-    ("AdroitHandDoor", ScoreRef { name: "door", min: -56.512833, max: 2880.5693 }),
-    ("AdroitHandRelocate", ScoreRef { name: "relocate", min: -6.425911, max: 4233.8778 }),
-    ("AdroitHandHammer", ScoreRef { name: "hammer", min: -274.856578, max: 12794.1348 }),
+    (
+        "Hopper",
+        ScoreRef {
+            name: "hopper",
+            min: -20.272305,
+            max: 3234.3,
+        },
+    ),
+    (
+        "Walker2d",
+        ScoreRef {
+            name: "walker2d",
+            min: 1.629008,
+            max: 4592.3,
+        },
+    ),
+    (
+        "HalfCheetah",
+        ScoreRef {
+            name: "halfcheetah",
+            min: -280.178953,
+            max: 12135.0,
+        },
+    ),
+    (
+        "Ant",
+        ScoreRef {
+            name: "ant",
+            min: -325.6,
+            max: 3879.7,
+        },
+    ),
+    (
+        "AdroitHandPen",
+        ScoreRef {
+            name: "pen",
+            min: 96.262799,
+            max: 3076.8331,
+        },
+    ),
+    (
+        "AdroitHandDoor",
+        ScoreRef {
+            name: "door",
+            min: -56.512833,
+            max: 2880.5693,
+        },
+    ),
+    (
+        "AdroitHandRelocate",
+        ScoreRef {
+            name: "relocate",
+            min: -6.425911,
+            max: 4233.8778,
+        },
+    ),
+    (
+        "AdroitHandHammer",
+        ScoreRef {
+            name: "hammer",
+            min: -274.856578,
+            max: 12794.1348,
+        },
+    ),
 ];
 
 /// The reference returns for a Gymnasium ID (`Hopper-v4`, `AdroitHandDoor-v1`, ...), or a D4RL
@@ -52,8 +108,14 @@ mod tests {
     #[test]
     fn names_resolve() {
         assert_eq!(score_ref("Hopper-v5").map(|r| r.name), Some("hopper"));
-        assert_eq!(score_ref("hopper-medium-v2").map(|r| r.name), Some("hopper"));
-        assert_eq!(score_ref("AdroitHandRelocate-v1").map(|r| r.name), Some("relocate"));
+        assert_eq!(
+            score_ref("hopper-medium-v2").map(|r| r.name),
+            Some("hopper")
+        );
+        assert_eq!(
+            score_ref("AdroitHandRelocate-v1").map(|r| r.name),
+            Some("relocate")
+        );
         assert_eq!(score_ref("door").map(|r| r.name), Some("door"));
         assert!(score_ref("CartPole-v1").is_none());
         // hopper: (1000 - (-20.272305)) / (3234.3 + 20.272305) * 100

@@ -2,9 +2,9 @@
 //! rewards, `terminated`/`truncated` and time limits (gymnasium 1.4.0, gymnasium-robotics 1.4.2,
 //! MuJoCo 3.17.0), plus `set_state`/`get_state` for replay and parity checks.
 //!
-//! - [`sim`]: the shared MuJoCo core (Gymnasium's `MujocoEnv`).
-//! - [`locomotion`]: Hopper, Walker2d, HalfCheetah, Ant (v4 and v5).
-//! - [`adroit`]: AdroitHandDoor/Pen/Relocate/Hammer-v1.
+//! - [`sim`] — the shared MuJoCo core (Gymnasium's `MujocoEnv`).
+//! - [`locomotion`] — Hopper, Walker2d, HalfCheetah, Ant (v4 and v5).
+//! - [`adroit`] — AdroitHandDoor/Pen/Relocate/Hammer-v1.
 
 pub mod adroit;
 pub mod locomotion;
@@ -76,7 +76,9 @@ pub fn make_vec(
     n: usize,
     opts: &EnvOptions,
 ) -> Result<VecEnv<Box<dyn MujocoTask>>, EnvError> {
-    let envs = (0..n).map(|_| make(id, opts)).collect::<Result<Vec<_>, _>>()?;
+    let envs = (0..n)
+        .map(|_| make(id, opts))
+        .collect::<Result<Vec<_>, _>>()?;
     VecEnv::new(envs)
 }
 

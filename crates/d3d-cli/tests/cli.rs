@@ -1,0 +1,181 @@
+//! The `d3d` binary end to end: replay output, rollouts under drops, and bad input — every
+//! error is one line on stderr naming the file or flag, exit code 2, no panic or backtrace.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn d3d(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .args(args)
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("run d3d")
+}
+
+/// Asserts a clean failure: exit 2, one stderr line containing every `needle`.
+fn assert_bad_input(out: &Output, needles: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "exit code; stderr: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line on stderr, got: {err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("backtrace"),
+        "{err}"
+    );
+    for n in needles {
+        assert!(err.contains(n), "stderr should name `{n}`: {err}");
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write");
+    p.display().to_string()
+}
+
+fn hopper_state() -> (Vec<f64>, Vec<f64>) {
+    let qpos = vec![0.0, 1.25, 0.01, -0.02, 0.03, 0.01];
+    let qvel = vec![0.1, -0.05, 0.0, 0.02, 0.0, -0.01];
+    (qpos, qvel)
+}
+
+#[test]
+fn replay_prints_obs_then_one_line_per_action() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (qpos, qvel) = hopper_state();
+    let actions: Vec<Vec<f32>> = (0..5).map(|i| vec![0.1 * i as f32, -0.2, 0.3]).collect();
+    let body = serde_json::json!({"qpos": qpos, "qvel": qvel, "actions": actions});
+    let f = write(dir.path(), "in.json", &body.to_string());
+    let out = d3d(&["replay", "--env", "Hopper-v4", "--input", &f]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json line"))
+        .collect();
+    assert_eq!(lines.len(), 6);
+    // Hopper-v4 obs = qpos[1:] ++ clip(qvel, -10, 10)
+    let first: Vec<f64> = serde_json::from_value(lines[0]["obs"].clone()).expect("obs");
+    let want: Vec<f64> = qpos[1..].iter().chain(&qvel).copied().collect();
+    assert_eq!(first, want);
+    for l in &lines[1..] {
+        assert_eq!(l["obs"].as_array().map(Vec::len), Some(11));
+        assert!(l["reward"].is_f64());
+        assert_eq!(l["terminated"], false);
+        assert_eq!(l["truncated"], false);
+    }
+}
+
+#[test]
+fn replay_bad_input() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (qpos, qvel) = hopper_state();
+    let missing = dir.path().join("nope.json").display().to_string();
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v4", "--input", &missing]),
+        &["nope.json"],
+    );
+    let corrupt = write(dir.path(), "corrupt.json", "{\"qpos\": [1, 2");
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v4", "--input", &corrupt]),
+        &["corrupt.json", "JSON"],
+    );
+    let short = serde_json::json!({"qpos": &qpos[..4], "qvel": qvel, "actions": [[0.0, 0.0, 0.0]]});
+    let f = write(dir.path(), "short.json", &short.to_string());
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v4", "--input", &f]),
+        &["short.json", "qpos"],
+    );
+    let wrong_act = serde_json::json!({"qpos": qpos, "qvel": qvel, "actions": [[0.0, 0.0]]});
+    let f = write(dir.path(), "act.json", &wrong_act.to_string());
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v4", "--input", &f]),
+        &["act.json", "actions[0]"],
+    );
+    let no_key = serde_json::json!({"qpos": qpos, "actions": []});
+    let f = write(dir.path(), "nokey.json", &no_key.to_string());
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v4", "--input", &f]),
+        &["nokey.json", "qvel"],
+    );
+    let ok = serde_json::json!({"qpos": qpos, "qvel": qvel, "actions": []});
+    let f = write(dir.path(), "ok.json", &ok.to_string());
+    assert_bad_input(
+        &d3d(&["replay", "--env", "Hopper-v9", "--input", &f]),
+        &["--env", "Hopper-v9"],
+    );
+}
+
+#[test]
+fn rollout_under_drops_writes_summary_json() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let json = dir.path().join("r.json");
+    let out = d3d(&[
+        "rollout",
+        "--env",
+        "Hopper-v4",
+        "--episodes",
+        "3",
+        "--drop-rates",
+        "0,0.5",
+        "--json",
+        json.to_str().expect("path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    let results = v["results"].as_array().expect("results");
+    assert_eq!(results.len(), 2);
+    assert_eq!(results[0]["drop_fraction"], 0.0);
+    let f = results[1]["drop_fraction"].as_f64().expect("fraction");
+    assert!(f > 0.2 && f < 0.8, "{f}");
+    for r in results {
+        let eps = r["episodes"].as_array().expect("episodes");
+        assert_eq!(eps.len(), 3);
+        for e in eps {
+            let t = e["true_return"].as_f64().expect("return");
+            let d = e["delivered_return"].as_f64().expect("delivered");
+            assert!((t - d).abs() < 1e-9, "rewards conserved: {t} vs {d}");
+        }
+    }
+}
+
+#[test]
+fn drop_rate_outside_range_is_rejected() {
+    for rate in ["1.0", "-0.1", "1.5"] {
+        let arg = format!("--drop-rates={rate}");
+        assert_bad_input(
+            &d3d(&["rollout", "--episodes", "1", &arg]),
+            &["--drop-rates", "[0, 1)"],
+        );
+    }
+    assert_bad_input(
+        &d3d(&[
+            "rollout",
+            "--episodes",
+            "1",
+            "--drop-rates",
+            "0.8",
+            "--drop-model",
+            "gilbert-elliott",
+            "--burst-length",
+            "2",
+        ]),
+        &["--burst-length"],
+    );
+}
+
+#[test]
+fn unknown_env_is_rejected() {
+    assert_bad_input(
+        &d3d(&["rollout", "--env", "Nope-v0", "--episodes", "1"]),
+        &["--env", "Nope-v0"],
+    );
+}
