@@ -1,40 +1,58 @@
-"""Gymnasium's env steps/s measured the way `d3d bench env` measures d3d: uniform random float32
-actions, reset at episode end; 1 thread = one env in this process, N threads = N envs in
-gymnasium's AsyncVectorEnv (one worker process each, the closest Python has to threads).
+"""Gymnasium's env steps/s measured the way `d3d bench env` measures d3d: uniform random
+float32 actions, reset at episode end, for thread counts 1 and 2 and two modes:
+- lockstep: N envs stepped together (1 thread: SyncVectorEnv in this process; 2: AsyncVectorEnv,
+  one worker process per env, the closest Python has to threads), autoreset on episode end;
+- free: each env runs its steps in its own process (multiprocessing), no synchronisation.
 
-Usage: .deps/pyref/bin/python bench/gym_env_bench.py [--env Hopper-v4] [--steps 50000]
+Usage: .deps/pyref/bin/python bench/gym_env_bench.py [--env Hopper-v4] [--steps 20000]
+           [--envs-per-thread 1]
 """
 import argparse
 import json
+import multiprocessing as mp
 import time
+import warnings
 
 import gymnasium as gym
 import numpy as np
 
+warnings.filterwarnings("ignore")
 
-def single(env_id, steps):
+
+def free_loop(args):
+    env_id, steps, seed = args
     env = gym.make(env_id)
-    env.reset(seed=0)
-    rng = np.random.default_rng(0)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
     lo, hi = env.action_space.low, env.action_space.high
     t0 = time.perf_counter()
     for _ in range(steps):
-        a = rng.uniform(lo, hi).astype(np.float32)
-        _, _, term, trunc, _ = env.step(a)
+        _, _, term, trunc, _ = env.step(rng.uniform(lo, hi).astype(np.float32))
         if term or trunc:
             env.reset()
-    return steps / (time.perf_counter() - t0)
+    return time.perf_counter() - t0
 
 
-def vector(env_id, n, steps):
-    venv = gym.vector.AsyncVectorEnv([lambda: gym.make(env_id)] * n)
+def free(env_id, threads, n, steps):
+    if threads == 1:
+        dt = sum(free_loop((env_id, steps, i)) for i in range(n))
+    else:
+        with mp.Pool(threads) as pool:
+            t0 = time.perf_counter()
+            pool.map(free_loop, [(env_id, steps, i) for i in range(n)])
+            dt = time.perf_counter() - t0
+    return n * steps / dt
+
+
+def lockstep(env_id, threads, n, steps):
+    fns = [lambda: gym.make(env_id)] * n
+    venv = gym.vector.SyncVectorEnv(fns) if threads == 1 else gym.vector.AsyncVectorEnv(fns)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
     lo, hi = venv.single_action_space.low, venv.single_action_space.high
     t0 = time.perf_counter()
     for _ in range(steps):
-        a = rng.uniform(lo, hi, size=(n, lo.shape[0])).astype(np.float32)
-        venv.step(a)  # autoreset on done
+        venv.step(rng.uniform(lo, hi, size=(n, lo.shape[0])).astype(np.float32))
     dt = time.perf_counter() - t0
     venv.close()
     return n * steps / dt
@@ -43,10 +61,15 @@ def vector(env_id, n, steps):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--env", default="Hopper-v4")
-    p.add_argument("--steps", type=int, default=50000)
+    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--envs-per-thread", type=int, default=1)
     args = p.parse_args()
-    rows = [{"threads": 1, "steps_per_sec": single(args.env, args.steps)},
-            {"threads": 2, "steps_per_sec": vector(args.env, 2, args.steps)}]
+    rows = []
+    for mode, fn in (("lockstep", lockstep), ("free", free)):
+        for threads in (1, 2):
+            n = threads * args.envs_per_thread
+            rows.append({"mode": mode, "threads": threads, "envs": n,
+                         "steps_per_sec": fn(args.env, threads, n, args.steps)})
     print(json.dumps({"env": args.env, "gymnasium": gym.__version__, "results": rows}))
 
 

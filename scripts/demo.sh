@@ -9,7 +9,8 @@ mkdir -p demo-out
 echo "== d3d envs"
 $D3D envs
 echo
-echo "== Hopper-v4, random policy holding the last received frame, i.i.d. drops"
+echo "== Hopper-v4, random policy, i.i.d. drops (a random policy ignores what it observes, so its"
+echo "   return does not move with the drop rate; the drop statistics do. The D3D demo replaces this.)"
 $D3D rollout --env Hopper-v4 --episodes 10 --seed 0 --drop-rates 0,0.2,0.4,0.6,0.8 \
     --json demo-out/rollout_bernoulli.json
 echo
@@ -18,6 +19,6 @@ $D3D rollout --env Hopper-v4 --episodes 10 --seed 0 --drop-rates 0,0.2,0.4,0.6,0
     --drop-model gilbert-elliott --burst-length 8 --json demo-out/rollout_gilbert_elliott.json
 echo
 echo "== env speed"
-$D3D bench env --steps 20000
+$D3D bench env --steps 20000 --envs-per-thread 4
 echo
 echo "results in demo-out/"

@@ -1,21 +1,34 @@
-//! `d3d bench env`: environment steps per second, single env on 1 thread and N envs stepped
-//! together on a rayon pool of N threads (the vectorized form batched evaluation uses), with
-//! uniform random actions and a reset at every episode end. `bench/gym_env_bench.py` measures
-//! Gymnasium the same way for the ratio in the notes.
+//! `d3d bench env`: environment steps per second on a rayon pool of each thread count, with
+//! uniform random actions and a reset at every episode end, in two modes:
+//! - `lockstep` (default): all envs advance one step together, then synchronise — what batched
+//!   evaluation does, one agent decision per step for all envs;
+//! - `free`: every env runs its steps without waiting for the others (data collection).
+//!
+//! `bench/gym_env_bench.py` measures Gymnasium the same way for the ratio in the notes.
 
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use clap::{Args, Subcommand};
-use d3d_core::{Env, VecEnv};
+use clap::{Args, Subcommand, ValueEnum};
+use d3d_core::{Env, EnvError, EnvSpec};
 use d3d_mujoco::EnvOptions;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
-    /// Env steps/s of a task on each thread count (one env per thread).
+    /// Env steps/s of a task on each thread count.
     Env(EnvBenchArgs),
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BenchMode {
+    /// All envs step together and synchronise after every step (batched evaluation).
+    Lockstep,
+    /// Each env runs its steps without waiting for the others (collection).
+    Free,
 }
 
 #[derive(Args)]
@@ -26,9 +39,20 @@ pub struct EnvBenchArgs {
     /// Comma-separated thread counts.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     threads: Vec<usize>,
-    /// Env steps per thread count (per env).
+    /// Env steps per env.
     #[arg(long, default_value_t = 50_000)]
     steps: usize,
+    /// Envs per thread.
+    #[arg(long, default_value_t = 1)]
+    envs_per_thread: usize,
+    /// Comma-separated modes.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "lockstep,free"
+    )]
+    mode: Vec<BenchMode>,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -42,6 +66,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
 
 #[derive(serde::Serialize)]
 struct EnvBenchRow {
+    mode: BenchMode,
     threads: usize,
     envs: usize,
     steps: usize,
@@ -49,74 +74,105 @@ struct EnvBenchRow {
     steps_per_sec: f64,
 }
 
+/// One env with its own action RNG.
+struct Worker {
+    env: Box<dyn d3d_mujoco::MujocoTask>,
+    rng: ChaCha8Rng,
+    action: Vec<f32>,
+}
+
+impl Worker {
+    /// One random step, resetting at episode end.
+    fn step(&mut self, spec: &EnvSpec) -> Result<(), EnvError> {
+        for (i, x) in self.action.iter_mut().enumerate() {
+            *x = self
+                .rng
+                .random_range(spec.action_low[i]..spec.action_high[i]);
+        }
+        let st = self.env.step(&self.action)?;
+        if st.terminated || st.truncated {
+            self.env.reset(None)?;
+        }
+        Ok(())
+    }
+}
+
 fn env_bench(args: &EnvBenchArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps: must be at least 1");
+    anyhow::ensure!(
+        args.envs_per_thread > 0,
+        "--envs-per-thread: must be at least 1"
+    );
+    let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
+        .context("--env")?
+        .spec()
+        .clone();
     let mut rows = Vec::new();
-    for &threads in &args.threads {
-        anyhow::ensure!(threads > 0, "--threads: must be at least 1");
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .context("--threads")?;
-        let mut venv =
-            d3d_mujoco::make_vec(&args.env, threads, &EnvOptions::default()).context("--env")?;
-        let seeds: Vec<Option<u64>> = (0..threads as u64).map(Some).collect();
-        let row = pool.install(|| -> Result<EnvBenchRow> {
-            venv.reset(&seeds)?;
-            let spec = venv.spec().clone();
-            let mut rng = ChaCha8Rng::seed_from_u64(0);
-            let mut actions = vec![vec![0f32; spec.act_dim]; threads];
+    for &mode in &args.mode {
+        for &threads in &args.threads {
+            anyhow::ensure!(threads > 0, "--threads: must be at least 1");
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .context("--threads")?;
+            let n = threads * args.envs_per_thread;
+            let mut workers = (0..n as u64)
+                .map(|i| {
+                    let mut env = d3d_mujoco::make(&args.env, &EnvOptions::default())?;
+                    env.reset(Some(i))?;
+                    let rng = ChaCha8Rng::seed_from_u64(i);
+                    Ok(Worker {
+                        env,
+                        rng,
+                        action: vec![0.0; spec.act_dim],
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
             let start = Instant::now();
-            for _ in 0..args.steps {
-                for a in actions.iter_mut() {
-                    for (i, x) in a.iter_mut().enumerate() {
-                        *x = rng.random_range(spec.action_low[i]..spec.action_high[i]);
-                    }
+            pool.install(|| -> Result<(), EnvError> {
+                match mode {
+                    BenchMode::Lockstep => (0..args.steps)
+                        .try_for_each(|_| workers.par_iter_mut().try_for_each(|w| w.step(&spec))),
+                    BenchMode::Free => workers
+                        .par_iter_mut()
+                        .try_for_each(|w| (0..args.steps).try_for_each(|_| w.step(&spec))),
                 }
-                let steps = venv.step(&actions, None)?;
-                reset_finished(&mut venv, &steps)?;
-            }
+            })?;
             let seconds = start.elapsed().as_secs_f64();
-            let total = args.steps * threads;
-            Ok(EnvBenchRow {
+            let total = args.steps * n;
+            rows.push(EnvBenchRow {
+                mode,
                 threads,
-                envs: threads,
+                envs: n,
                 steps: total,
                 seconds,
                 steps_per_sec: total as f64 / seconds,
-            })
-        })?;
-        rows.push(row);
+            });
+        }
     }
     if args.json {
-        println!(
-            "{}",
-            serde_json::json!({ "env": args.env, "mujoco": "3.17.0", "results": rows })
-        );
-    } else {
-        println!(
-            "{} (MuJoCo 3.17.0, random actions, one env per thread)",
-            args.env
-        );
-        println!(
-            "{:>8} {:>12} {:>10} {:>14}",
-            "threads", "env steps", "seconds", "steps/s"
-        );
-        for r in &rows {
-            println!(
-                "{:>8} {:>12} {:>10.2} {:>14.0}",
-                r.threads, r.steps, r.seconds, r.steps_per_sec
-            );
-        }
+        let body = serde_json::json!({ "env": args.env, "mujoco": "3.17.0", "results": rows });
+        println!("{body}");
+        return Ok(());
     }
-    Ok(())
-}
-
-fn reset_finished<E: Env>(venv: &mut VecEnv<E>, steps: &[Option<d3d_core::Step>]) -> Result<()> {
-    for (env, st) in venv.envs_mut().iter_mut().zip(steps) {
-        if st.as_ref().is_some_and(|s| s.terminated || s.truncated) {
-            env.reset(None)?;
-        }
+    println!(
+        "{} (MuJoCo 3.17.0, uniform random actions, reset at episode end)",
+        args.env
+    );
+    println!(
+        "{:>9} {:>8} {:>6} {:>12} {:>9} {:>10}",
+        "mode", "threads", "envs", "env steps", "seconds", "steps/s"
+    );
+    for r in &rows {
+        println!(
+            "{:>9} {:>8} {:>6} {:>12} {:>9.2} {:>10.0}",
+            format!("{:?}", r.mode).to_lowercase(),
+            r.threads,
+            r.envs,
+            r.steps,
+            r.seconds,
+            r.steps_per_sec
+        );
     }
     Ok(())
 }
