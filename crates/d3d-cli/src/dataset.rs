@@ -58,8 +58,8 @@ fn info(args: &InfoArgs) -> Result<()> {
         check_dims(
             env,
             &args.path.display().to_string(),
-            info.obs_dim,
-            info.act_dim,
+            info.stats.obs_dim,
+            info.stats.act_dim,
         )?;
     }
     if args.json {
@@ -68,12 +68,12 @@ fn info(args: &InfoArgs) -> Result<()> {
     }
     println!("dataset      {}", args.path.display());
     println!("format       {}", info.format);
-    println!("transitions  {}", info.transitions);
-    println!("episodes     {}", info.episodes);
-    println!("obs/act dim  {}/{}", info.obs_dim, info.act_dim);
+    println!("transitions  {}", info.stats.transitions);
+    println!("episodes     {}", info.stats.episodes);
+    println!("obs/act dim  {}/{}", info.stats.obs_dim, info.stats.act_dim);
     println!(
         "return       {:.2} ± {:.2} (min {:.2}, max {:.2})",
-        info.return_mean, info.return_std, info.return_min, info.return_max
+        info.stats.return_mean, info.stats.return_std, info.stats.return_min, info.stats.return_max
     );
     if let Some(s) = info.normalized_score {
         println!("normalized   {s:.2} (D4RL score of the mean return)");

@@ -27,7 +27,7 @@ pub fn envs(args: &EnvsArgs) -> Result<()> {
             "env", "obs_dim", "act_dim", "time_limit"
         );
     }
-    for id in d3d_mujoco::ENV_IDS {
+    for id in d3d_mujoco::env_ids() {
         let env = d3d_mujoco::make(id, &EnvOptions::default())?;
         let s = env.spec();
         if args.json {

@@ -17,7 +17,7 @@ mod minari;
 
 use std::path::{Path, PathBuf};
 
-use d3d_core::{Dataset, DatasetError};
+use d3d_core::{Dataset, DatasetError, DatasetStats};
 
 pub use d4rl::{read_d4rl, write_d4rl};
 pub use minari::read_minari;
@@ -160,15 +160,8 @@ pub fn detect(path: impl AsRef<Path>) -> Result<Format, DataError> {
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct DatasetInfo {
     pub format: Format,
-    pub transitions: usize,
-    pub episodes: usize,
-    pub obs_dim: usize,
-    pub act_dim: usize,
-    pub return_mean: f64,
-    /// Population std of the episode returns (numpy's default).
-    pub return_std: f64,
-    pub return_min: f64,
-    pub return_max: f64,
+    #[serde(flatten)]
+    pub stats: DatasetStats,
     /// D4RL normalized score of `return_mean` for the given env (d4rl/infos.py references).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub normalized_score: Option<f64>,
@@ -192,14 +185,7 @@ pub fn info(path: impl AsRef<Path>, env_id: Option<&str>) -> Result<DatasetInfo,
     let s = dataset.stats();
     Ok(DatasetInfo {
         format,
-        transitions: s.transitions,
-        episodes: s.episodes,
-        obs_dim: s.obs_dim,
-        act_dim: s.act_dim,
-        return_mean: s.return_mean,
-        return_std: s.return_std,
-        return_min: s.return_min,
-        return_max: s.return_max,
         normalized_score: normalized(s.return_mean)?,
+        stats: s,
     })
 }

@@ -224,7 +224,7 @@ fn minari_dataset_reads() {
     assert_eq!(read_any(&h5).unwrap(), (d.clone(), Format::Minari));
     let info = d3d_data::info(&folder, Some("Hopper-v5")).unwrap();
     assert_eq!(info.format, Format::Minari);
-    assert_eq!(info.episodes, eps.len());
+    assert_eq!(info.stats.episodes, eps.len());
 }
 
 #[test]

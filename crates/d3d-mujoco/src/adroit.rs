@@ -35,6 +35,9 @@ const FRAME_SKIP: usize = 5;
 type Data = MjData<Arc<MjModel>>;
 
 /// Builds the Adroit task `id`; `Ok(None)` when `id` is not an Adroit ID.
+/// The Adroit IDs this module builds.
+pub const IDS: &[&str] = &[Door::ID, Pen::ID, Relocate::ID, Hammer::ID];
+
 pub fn make(id: &str, opts: &EnvOptions) -> Result<Option<Box<dyn MujocoTask>>, EnvError> {
     fn build<T: Task>() -> Result<Box<dyn MujocoTask>, EnvError> {
         Ok(Box::new(Adroit::<T>::new()?))

@@ -40,21 +40,10 @@ pub struct EnvOptions {
     pub use_contact_forces: Option<bool>,
 }
 
-/// Every task ID `make` knows.
-pub const ENV_IDS: &[&str] = &[
-    "Hopper-v4",
-    "Walker2d-v4",
-    "HalfCheetah-v4",
-    "Ant-v4",
-    "Hopper-v5",
-    "Walker2d-v5",
-    "HalfCheetah-v5",
-    "Ant-v5",
-    "AdroitHandDoor-v1",
-    "AdroitHandPen-v1",
-    "AdroitHandRelocate-v1",
-    "AdroitHandHammer-v1",
-];
+/// Every task ID `make` knows, locomotion first.
+pub fn env_ids() -> impl Iterator<Item = &'static str> {
+    locomotion::IDS.iter().chain(adroit::IDS).copied()
+}
 
 /// Builds the task with Gymnasium ID `id`.
 pub fn make(id: &str, opts: &EnvOptions) -> Result<Box<dyn MujocoTask>, EnvError> {
@@ -66,7 +55,7 @@ pub fn make(id: &str, opts: &EnvOptions) -> Result<Box<dyn MujocoTask>, EnvError
     }
     Err(EnvError::UnknownId {
         id: id.to_string(),
-        known: ENV_IDS.join(", "),
+        known: env_ids().collect::<Vec<_>>().join(", "),
     })
 }
 

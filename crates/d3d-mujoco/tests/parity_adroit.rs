@@ -18,12 +18,7 @@ mod common;
 
 use d3d_mujoco::{make, EnvOptions, EnvState, MujocoTask};
 
-const IDS: [&str; 4] = [
-    "AdroitHandDoor-v1",
-    "AdroitHandPen-v1",
-    "AdroitHandRelocate-v1",
-    "AdroitHandHammer-v1",
-];
+use d3d_mujoco::adroit::IDS;
 const OBS_TOL: f64 = 1e-9;
 const REWARD_TOL: f64 = 1e-6;
 const STATE_TOL: f64 = 1e-12;
@@ -222,7 +217,7 @@ fn replay(case: &Case) -> Errors {
 fn adroit_matches_gymnasium_robotics() {
     let reference = reference();
     println!("reference: {:?}", reference.versions);
-    for id in IDS {
+    for &id in IDS {
         let cases: Vec<&Case> = reference.cases.iter().filter(|c| c.id == id).collect();
         assert!(cases.len() >= 3, "{id}: too few reference cases");
         let mut total = Errors::default();
@@ -306,7 +301,7 @@ fn rotations_match_reference() {
 
 #[test]
 fn seeded_resets_are_reproducible() {
-    for id in IDS {
+    for &id in IDS {
         let (mut a, mut b) = (new_task(id), new_task(id));
         let first = a.reset(Some(5)).expect("reset");
         assert_eq!(
@@ -342,7 +337,7 @@ fn seeded_resets_are_reproducible() {
 
 #[test]
 fn state_round_trip_time_limit_and_errors() {
-    for id in IDS {
+    for &id in IDS {
         let mut env = new_task(id);
         let act_dim = env.spec().act_dim;
         let limit = env.spec().max_episode_steps;

@@ -147,18 +147,9 @@ fn locomotion_matches_gymnasium() {
 
     // The reference must exercise what the test claims to cover.
     let cases = &reference.cases;
-    for id in [
-        "Hopper-v4",
-        "Walker2d-v4",
-        "HalfCheetah-v4",
-        "Ant-v4",
-        "Hopper-v5",
-        "Walker2d-v5",
-        "HalfCheetah-v5",
-        "Ant-v5",
-    ] {
+    for id in d3d_mujoco::locomotion::IDS {
         assert!(
-            cases.iter().any(|c| c.id == id),
+            cases.iter().any(|c| c.id == *id),
             "no reference case for {id}"
         );
     }
