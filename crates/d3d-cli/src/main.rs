@@ -8,9 +8,10 @@
 
 mod bench;
 mod dataset;
+mod eval;
 mod out;
 mod replay;
-mod rollout;
+mod train_online;
 
 use std::process::ExitCode;
 
@@ -24,7 +25,7 @@ use clap::{Parser, Subcommand};
 #[command(name = "d3d", version, about, long_about = None, propagate_version = true)]
 #[command(after_help = "Examples:\n  \
     d3d envs\n  \
-    d3d rollout --env Hopper-v4 --drop-rates 0,0.4,0.8 --episodes 5\n  \
+    d3d eval --env Hopper-v4 --policy expert --drop-rates 0,0.4,0.8 --episodes 10\n  \
     d3d replay --env Hopper-v4 --input state.json\n  \
     d3d dataset info hopper-medium-v2.hdf5 --env Hopper-v4 --json\n  \
     d3d bench env")]
@@ -36,14 +37,17 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// List the environments with their observation/action dims and time limits.
-    Envs(rollout::EnvsArgs),
+    Envs(eval::EnvsArgs),
     /// Set a state as Gymnasium's set_state does, step actions, print JSON lines (parity checks).
     Replay(replay::ReplayArgs),
-    /// Roll a simple policy out under frame drops and summarise returns and drop statistics.
-    Rollout(rollout::RolloutArgs),
+    /// Evaluate a policy under frame drops: returns, normalized scores, drop statistics.
+    Eval(eval::EvalArgs),
     /// Inspect offline datasets (D4RL HDF5 files, Minari dataset folders).
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Train an online agent (TD3: the paper's TD3 baseline and the data-collection policy).
+    #[command(subcommand)]
+    TrainOnline(train_online::TrainOnlineCommand),
     /// Benchmarks (environment steps per second on 1 and 2 threads).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -52,10 +56,11 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Envs(a) => rollout::envs(&a),
+        Command::Envs(a) => eval::envs(&a),
         Command::Replay(a) => replay::run(&a),
-        Command::Rollout(a) => rollout::run(&a),
+        Command::Eval(a) => eval::run(&a),
         Command::Dataset(c) => dataset::run(&c),
+        Command::TrainOnline(c) => train_online::run(&c),
         Command::Bench(c) => bench::run(&c),
     };
     match result {

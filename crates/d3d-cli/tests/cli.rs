@@ -114,7 +114,7 @@ fn rollout_under_drops_writes_summary_json() {
     let dir = tempfile::tempdir().expect("tmp");
     let json = dir.path().join("r.json");
     let out = d3d(&[
-        "rollout",
+        "eval",
         "--env",
         "Hopper-v4",
         "--episodes",
@@ -152,13 +152,13 @@ fn drop_rate_outside_range_is_rejected() {
     for rate in ["1.0", "-0.1", "1.5"] {
         let arg = format!("--drop-rates={rate}");
         assert_bad_input(
-            &d3d(&["rollout", "--episodes", "1", &arg]),
+            &d3d(&["eval", "--episodes", "1", &arg]),
             &["--drop-rates", "[0, 1)"],
         );
     }
     assert_bad_input(
         &d3d(&[
-            "rollout",
+            "eval",
             "--episodes",
             "1",
             "--drop-rates",
@@ -175,7 +175,7 @@ fn drop_rate_outside_range_is_rejected() {
 #[test]
 fn unknown_env_is_rejected() {
     assert_bad_input(
-        &d3d(&["rollout", "--env", "Nope-v0", "--episodes", "1"]),
+        &d3d(&["eval", "--env", "Nope-v0", "--episodes", "1"]),
         &["--env", "Nope-v0"],
     );
 }

@@ -25,6 +25,13 @@ pub trait Agent {
         reward: &[f64],
         active: &[bool],
     ) -> Result<Vec<Vec<f32>>, EnvError>;
+
+    /// The states the agent put in place of the dropped observations at its last `act` call
+    /// (`Some` for env i where `obs[i]` was `None` and the env was active), for the evaluator's
+    /// substitution error. Agents that substitute nothing return `None`.
+    fn substitutes(&self) -> Option<&[Option<Vec<f64>>]> {
+        None
+    }
 }
 
 /// One finished episode.
@@ -35,6 +42,9 @@ pub struct EpisodeResult {
     pub terminated: bool,
     /// Adroit: success at the last step, where the task defines it.
     pub success: Option<bool>,
+    /// Mean absolute error of the substituted states against the true ones, over the dropped
+    /// steps of the episode (`None` when nothing was substituted).
+    pub substitution_mae: Option<f64>,
     #[serde(flatten)]
     pub drops: DropStats,
 }
@@ -62,7 +72,10 @@ pub fn run_episodes<E: Env>(
         .collect::<Result<_, _>>()?;
     agent.reset(seeds, &first)?;
     let n = envs.len();
+    let mut truth: Vec<Vec<f64>> = first.clone();
     let mut obs: Vec<Option<Vec<f64>>> = first.into_iter().map(Some).collect();
+    // per env: (sum of |substitute - truth| / dim, number of substituted steps)
+    let mut sub_err = vec![(0.0f64, 0usize); n];
     let mut reward = vec![0.0; n];
     let mut active = vec![true; n];
     let mut results: Vec<Option<EpisodeResult>> = vec![None; n];
@@ -74,6 +87,17 @@ pub fn run_episodes<E: Env>(
                 expected: n,
                 got: actions.len(),
             });
+        }
+        if let Some(subs) = agent.substitutes() {
+            for (i, s) in subs.iter().enumerate().take(n) {
+                if let (Some(s), true, None) = (s, active[i], &obs[i]) {
+                    let t = &truth[i];
+                    let mae = s.iter().zip(t).map(|(a, b)| (a - b).abs()).sum::<f64>()
+                        / t.len().max(1) as f64;
+                    sub_err[i].0 += mae;
+                    sub_err[i].1 += 1;
+                }
+            }
         }
         let steps: Vec<Option<DroppedStep>> = envs
             .par_iter_mut()
@@ -89,6 +113,7 @@ pub fn run_episodes<E: Env>(
             };
             reward[i] = st.reward;
             obs[i] = st.obs;
+            truth[i] = st.true_obs;
             if st.terminated || st.truncated {
                 active[i] = false;
                 obs[i] = None;
@@ -98,6 +123,8 @@ pub fn run_episodes<E: Env>(
                     steps: drops.steps,
                     terminated: st.terminated,
                     success: st.success,
+                    substitution_mae: (sub_err[i].1 > 0)
+                        .then(|| sub_err[i].0 / sub_err[i].1 as f64),
                     drops,
                 });
             }
@@ -115,6 +142,7 @@ pub fn run_episodes<E: Env>(
 pub struct HoldLast<A> {
     pub inner: A,
     last: Vec<Vec<f64>>,
+    subs: Vec<Option<Vec<f64>>>,
 }
 
 impl<A: Agent> HoldLast<A> {
@@ -122,6 +150,7 @@ impl<A: Agent> HoldLast<A> {
         Self {
             inner,
             last: Vec::new(),
+            subs: Vec::new(),
         }
     }
 }
@@ -149,7 +178,16 @@ impl<A: Agent> Agent for HoldLast<A> {
                 on.then(|| last.clone())
             })
             .collect();
+        self.subs = obs
+            .iter()
+            .zip(&held)
+            .map(|(o, h)| if o.is_none() { h.clone() } else { None })
+            .collect();
         self.inner.act(&held, reward, active)
+    }
+
+    fn substitutes(&self) -> Option<&[Option<Vec<f64>>]> {
+        Some(&self.subs)
     }
 }
 
@@ -293,5 +331,138 @@ mod tests {
             .map(|s| s[0].as_ref().map_or(-1.0, |v| v[0]))
             .collect();
         assert_eq!(got, [1.0, 1.0, 1.0, 4.0, 4.0]);
+    }
+}
+
+/// The summary of one evaluation setting (a drop rate with one estimation mode) over its
+/// episodes: what `d3d eval` prints and writes as JSON.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SettingResult {
+    pub drop_rate: f64,
+    /// How dropped frames are handled: `hold` (last received observation) for the baselines,
+    /// `iterative` / `direct` for D3D.
+    pub estimation: String,
+    /// True (undiscounted) episode returns.
+    pub returns: Vec<f64>,
+    pub return_mean: f64,
+    pub return_ci95: f64,
+    /// D4RL normalized score (mean and 95% CI), where the task has reference returns.
+    pub normalized_mean: Option<f64>,
+    pub normalized_ci95: Option<f64>,
+    /// Dropped steps / steps over all episodes.
+    pub drop_fraction: f64,
+    pub longest_dropped_run: usize,
+    /// Mean over episodes of the per-episode substitution MAE (`None` if nothing substituted).
+    pub substitution_mae: Option<f64>,
+    /// Adroit: fraction of episodes that ended in success.
+    pub success_rate: Option<f64>,
+    pub episodes: Vec<EpisodeResult>,
+}
+
+impl SettingResult {
+    pub fn new(
+        env_id: &str,
+        drop_rate: f64,
+        estimation: &str,
+        episodes: Vec<EpisodeResult>,
+    ) -> Self {
+        let returns: Vec<f64> = episodes.iter().map(|e| e.drops.true_return).collect();
+        let r = mean_ci(&returns);
+        let norm: Option<Vec<f64>> = returns
+            .iter()
+            .map(|x| crate::scores::normalized_score(env_id, *x))
+            .collect();
+        let n = norm.as_deref().map(mean_ci);
+        let steps: usize = episodes.iter().map(|e| e.steps).sum();
+        let dropped: usize = episodes.iter().map(|e| e.drops.dropped).sum();
+        let maes: Vec<f64> = episodes.iter().filter_map(|e| e.substitution_mae).collect();
+        let successes: Option<Vec<bool>> = episodes.iter().map(|e| e.success).collect();
+        Self {
+            drop_rate,
+            estimation: estimation.to_string(),
+            return_mean: r.mean,
+            return_ci95: r.ci95,
+            normalized_mean: n.map(|m| m.mean),
+            normalized_ci95: n.map(|m| m.ci95),
+            drop_fraction: dropped as f64 / steps.max(1) as f64,
+            longest_dropped_run: episodes
+                .iter()
+                .map(|e| e.drops.longest_dropped_run)
+                .max()
+                .unwrap_or(0),
+            substitution_mae: (!maes.is_empty())
+                .then(|| maes.iter().sum::<f64>() / maes.len() as f64),
+            success_rate: successes
+                .filter(|s| !s.is_empty())
+                .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
+            returns,
+            episodes,
+        }
+    }
+}
+
+#[cfg(test)]
+mod substitution_tests {
+    use super::*;
+    use crate::drop::{DropConfig, DropModel};
+    use crate::env::{EnvSpec, Step};
+
+    /// obs = [t]: the true state at step t is t, so holding obs k at step t errs by t - k.
+    struct Counter {
+        spec: EnvSpec,
+        t: usize,
+    }
+
+    impl Env for Counter {
+        fn spec(&self) -> &EnvSpec {
+            &self.spec
+        }
+        fn reset(&mut self, _: Option<u64>) -> Result<Vec<f64>, EnvError> {
+            self.t = 0;
+            Ok(vec![0.0])
+        }
+        fn step(&mut self, _: &[f32]) -> Result<Step, EnvError> {
+            self.t += 1;
+            Ok(Step {
+                obs: vec![self.t as f64],
+                reward: 1.0,
+                terminated: false,
+                truncated: self.t >= self.spec.max_episode_steps,
+                success: None,
+            })
+        }
+    }
+
+    #[test]
+    fn hold_substitution_error_is_measured_against_the_true_state() {
+        let spec = EnvSpec {
+            id: "Counter-v0".into(),
+            obs_dim: 1,
+            act_dim: 1,
+            max_episode_steps: 6,
+            action_low: vec![-1.0],
+            action_high: vec![1.0],
+        };
+        // steps 1..6; steps 2, 3 and 5 dropped
+        let mask = vec![false, true, true, false, true, false];
+        let cfg = DropConfig {
+            model: DropModel::Mask { mask },
+            seed: 0,
+        };
+        let env = Counter {
+            spec: spec.clone(),
+            t: 0,
+        };
+        let mut envs = vec![FrameDrop::new(env, cfg).expect("valid")];
+        let mut agent = HoldLast::new(RandomAgent::new(&spec));
+        let res = run_episodes(&mut envs, &mut agent, &[0], |_| {}).expect("run");
+        // decisions after steps 2, 3 and 5 hold obs 1, 1 and 4: errors 1, 2, 1
+        let mae = res[0].substitution_mae.expect("substituted");
+        assert!((mae - 4.0 / 3.0).abs() < 1e-12, "{mae}");
+        let s = SettingResult::new("Counter-v0", 0.5, "hold", res);
+        assert_eq!(s.returns, vec![6.0]);
+        assert!((s.drop_fraction - 0.5).abs() < 1e-12);
+        assert_eq!(s.longest_dropped_run, 2);
+        assert!(s.normalized_mean.is_none());
     }
 }

@@ -15,4 +15,6 @@ pub mod scores;
 pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
 pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};
 pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};
-pub use eval::{mean_ci, run_episodes, Agent, EpisodeResult, HoldLast, MeanCi, RandomAgent};
+pub use eval::{
+    mean_ci, run_episodes, Agent, EpisodeResult, HoldLast, MeanCi, RandomAgent, SettingResult,
+};

@@ -1,16 +1,19 @@
-//! `d3d envs` and `d3d rollout`: a simple policy run under the RDMDP frame-drop protocol
-//! (paper eq. 1-2) through the batched evaluator, with a summary per drop rate: true return,
-//! D4RL normalized score (mean ± 95% CI), observed drop fraction and longest dropped run.
+//! `d3d envs` and `d3d eval`: a policy run under the RDMDP frame-drop protocol (paper eq. 1-2)
+//! through the batched evaluator (the episodes of one setting run together, one network batch
+//! per step), with a table and JSON per drop rate: returns, mean ± 95% CI, D4RL normalized
+//! mean ± CI, observed drop fraction, longest dropped run and the substitution error.
+//! Baseline policies (frozen TD3, random) see the last received observation when a frame is
+//! dropped (`hold`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use d3d_core::{
-    mean_ci, run_episodes, scores, Agent, DropConfig, DropModel, EpisodeResult, FrameDrop,
-    HoldLast, RandomAgent,
+    run_episodes, Agent, DropConfig, DropModel, FrameDrop, HoldLast, RandomAgent, SettingResult,
 };
 use d3d_mujoco::{EnvOptions, MujocoTask};
+use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Args)]
@@ -51,11 +54,39 @@ pub enum DropModelArg {
     GilbertElliott,
 }
 
-/// Policies the foundation can run without a trained model.
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
-pub enum PolicyArg {
-    /// Uniform random actions within the action bounds.
-    Random,
+/// Where the shipped policies are: `$D3D_POLICIES`, else `policies/` of the source tree the
+/// binary was built from, else `policies/` above the executable.
+fn policies_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("D3D_POLICIES") {
+        return PathBuf::from(d);
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../policies");
+    if built.is_dir() {
+        return built;
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|exe| {
+            exe.ancestors()
+                .skip(1)
+                .take(4)
+                .map(|a| a.join("policies"))
+                .find(|p| p.is_dir())
+        })
+        .unwrap_or(built)
+}
+
+/// `--policy`: `random`, a shipped level (`expert`, `medium`) of the env, or a policy file.
+fn resolve_policy(policy: &str, env: &str) -> Option<PathBuf> {
+    match policy {
+        "random" => None,
+        "expert" | "medium" => Some(
+            policies_dir()
+                .join(env)
+                .join(format!("{policy}.safetensors")),
+        ),
+        path => Some(PathBuf::from(path)),
+    }
 }
 
 /// Drop-protocol flags shared by every command that evaluates under drops.
@@ -94,13 +125,14 @@ impl DropArgs {
 }
 
 #[derive(Args)]
-pub struct RolloutArgs {
-    /// Gymnasium ID of the task.
-    #[arg(long, default_value = "Hopper-v4")]
-    env: String,
-    /// The policy to roll out.
-    #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
-    policy: PolicyArg,
+pub struct EvalArgs {
+    /// Gymnasium ID of the task (a policy file's own env by default).
+    #[arg(long)]
+    env: Option<String>,
+    /// `random`, `expert` or `medium` (the shipped TD3 policies of the env, policies/ENV/), or
+    /// a policy file (NAME.safetensors with NAME.json beside it, e.g. from train-online).
+    #[arg(long, default_value = "random")]
+    policy: String,
     #[command(flatten)]
     drops: DropArgs,
     /// Episodes per drop rate (run batched across threads).
@@ -109,40 +141,60 @@ pub struct RolloutArgs {
     /// Seed of the episodes (episode i uses seed + i) and of the drop pattern.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Ant: observe the contact forces (Ant-v4: 111 dims).
+    /// Ant: observe the contact forces (Ant-v4: 111 dims; a policy file's own setting by default).
     #[arg(long)]
     use_contact_forces: Option<bool>,
     /// Write the results (per rate: episodes and summary) as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
-/// Summary of one drop rate.
-#[derive(serde::Serialize)]
-struct RateSummary {
-    drop_rate: f64,
-    return_mean: f64,
-    return_ci95: f64,
-    normalized_mean: Option<f64>,
-    normalized_ci95: Option<f64>,
-    drop_fraction: f64,
-    longest_dropped_run: usize,
-    episodes: Vec<EpisodeResult>,
-}
-
-pub fn run(args: &RolloutArgs) -> Result<()> {
+pub fn run(args: &EvalArgs) -> Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
-    let opts = EnvOptions {
-        use_contact_forces: args.use_contact_forces,
-    };
+    let device = crate::train_online::parse_device(&args.device)?;
     let models = args
         .drops
         .drop_rates
         .iter()
         .map(|r| args.drops.model(*r))
         .collect::<Result<Vec<_>>>()?;
-    let probe = d3d_mujoco::make(&args.env, &opts).context("--env")?;
+    let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
+    let policy_path = resolve_policy(&args.policy, &env_guess);
+    let policy = policy_path
+        .as_deref()
+        .map(|p| ActorPolicy::load(p, device).with_context(|| format!("--policy {}", p.display())))
+        .transpose()?;
+    let env_id = match (&args.env, &policy) {
+        (Some(e), _) => e.clone(),
+        (None, Some(p)) => p.meta.env.clone(),
+        (None, None) => env_guess,
+    };
+    let opts = EnvOptions {
+        use_contact_forces: args
+            .use_contact_forces
+            .or(policy.as_ref().and_then(|p| p.meta.use_contact_forces)),
+    };
+    let probe = d3d_mujoco::make(&env_id, &opts).context("--env")?;
     let spec = probe.spec().clone();
+    if let Some(p) = &policy {
+        anyhow::ensure!(
+            p.meta.obs_dim == spec.obs_dim && p.meta.act_dim == spec.act_dim,
+            "--policy: made for {} ({}/{} dims), not {} ({}/{})",
+            p.meta.env,
+            p.meta.obs_dim,
+            p.meta.act_dim,
+            spec.id,
+            spec.obs_dim,
+            spec.act_dim
+        );
+    }
+    let mut agent: Box<dyn Agent> = match policy {
+        Some(p) => Box::new(HoldLast::new(p)),
+        None => Box::new(HoldLast::new(RandomAgent::new(&spec))),
+    };
     let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
     let bar = ProgressBar::new((models.len() * args.episodes * spec.max_episode_steps) as u64);
     bar.set_style(
@@ -151,14 +203,14 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
         )?
         .progress_chars("=> "),
     );
-    let mut summaries = Vec::new();
+    let mut results = Vec::new();
     for model in models {
         let rate = model.rate();
         bar.set_message(format!("{} μ={rate}", spec.id));
         let mut envs: Vec<FrameDrop<Box<dyn MujocoTask>>> = seeds
             .iter()
             .map(|_| {
-                let env = d3d_mujoco::make(&args.env, &opts)?;
+                let env = d3d_mujoco::make(&env_id, &opts)?;
                 Ok(FrameDrop::new(
                     env,
                     DropConfig {
@@ -168,66 +220,45 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
                 )?)
             })
             .collect::<Result<_>>()?;
-        let mut agent: Box<dyn Agent> = match args.policy {
-            PolicyArg::Random => Box::new(HoldLast::new(RandomAgent::new(&spec))),
-        };
         let episodes = run_episodes(&mut envs, agent.as_mut(), &seeds, |running| {
             bar.inc(running as u64);
         })?;
-        let returns: Vec<f64> = episodes.iter().map(|e| e.drops.true_return).collect();
-        let r = mean_ci(&returns);
-        let norm: Option<Vec<f64>> = returns
-            .iter()
-            .map(|x| scores::normalized_score(&spec.id, *x))
-            .collect();
-        let n = norm.as_deref().map(mean_ci);
-        let steps: usize = episodes.iter().map(|e| e.steps).sum();
-        let dropped: usize = episodes.iter().map(|e| e.drops.dropped).sum();
-        summaries.push(RateSummary {
-            drop_rate: rate,
-            return_mean: r.mean,
-            return_ci95: r.ci95,
-            normalized_mean: n.map(|m| m.mean),
-            normalized_ci95: n.map(|m| m.ci95),
-            drop_fraction: dropped as f64 / steps.max(1) as f64,
-            longest_dropped_run: episodes
-                .iter()
-                .map(|e| e.drops.longest_dropped_run)
-                .max()
-                .unwrap_or(0),
-            episodes,
-        });
+        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
     }
     bar.finish_and_clear();
     println!(
-        "{} — policy {:?}, {} episodes per rate, drop model {:?}",
+        "{} — policy {}, {} episodes per rate, drop model {:?}",
         spec.id, args.policy, args.episodes, args.drops.drop_model
     );
     println!(
-        "{:>6} {:>20} {:>18} {:>10} {:>12}",
-        "μ", "true return", "normalized", "dropped", "longest run"
+        "{:>6} {:>8} {:>20} {:>16} {:>9} {:>8} {:>9}",
+        "μ", "estim.", "true return", "normalized", "dropped", "longest", "subst.MAE"
     );
-    for s in &summaries {
+    for s in &results {
         let norm = match (s.normalized_mean, s.normalized_ci95) {
             (Some(m), Some(c)) => format!("{m:.1} ± {c:.1}"),
             _ => "-".into(),
         };
         println!(
-            "{:>6.2} {:>20} {:>18} {:>10.3} {:>12}",
+            "{:>6.2} {:>8} {:>20} {:>16} {:>9.3} {:>8} {:>9}",
             s.drop_rate,
+            s.estimation,
             format!("{:.1} ± {:.1}", s.return_mean, s.return_ci95),
             norm,
             s.drop_fraction,
-            s.longest_dropped_run
+            s.longest_dropped_run,
+            s.substitution_mae.map_or("-".into(), |m| format!("{m:.4}"))
         );
     }
     if let Some(path) = &args.json {
         let body = serde_json::json!({
             "env": spec.id,
-            "policy": format!("{:?}", args.policy).to_lowercase(),
+            "algo": if policy_path.is_some() { "td3" } else { "random" },
+            "policy": policy_path.as_ref().map_or("random".to_string(), |p| p.display().to_string()),
             "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
             "seed": args.seed,
-            "results": summaries,
+            "episodes": args.episodes,
+            "results": results,
         });
         crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
             .with_context(|| format!("--json {}", path.display()))?;

@@ -1,0 +1,134 @@
+//! `d3d train-online td3`: TD3 trained online on a MuJoCo task (d3d-nn `online`), with a
+//! progress bar, `metrics.jsonl`, periodic evaluation, policy checkpoints at fixed intervals
+//! (each with its evaluated return, `checkpoints.jsonl`) and `--resume` after a kill.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use d3d_mujoco::EnvOptions;
+use d3d_nn::online::{train_td3, OnlineConfig};
+use d3d_nn::td3::Td3Config;
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Subcommand)]
+pub enum TrainOnlineCommand {
+    /// TD3 (Fujimoto et al. 2018) with the reference code's defaults.
+    Td3(Td3Args),
+}
+
+#[derive(Args)]
+pub struct Td3Args {
+    /// Gymnasium ID of the task.
+    #[arg(long)]
+    env: String,
+    /// Total environment steps.
+    #[arg(long, default_value_t = 1_000_000)]
+    steps: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder (config.toml, metrics.jsonl, checkpoints.jsonl, policy_*.safetensors, state/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Evaluate every this many steps (10 episodes, no drops, deterministic policy).
+    #[arg(long, default_value_t = 5_000)]
+    eval_interval: usize,
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// Save a policy and the resume state every this many steps.
+    #[arg(long, default_value_t = 50_000)]
+    checkpoint_interval: usize,
+    /// Uniform random actions for the first steps (TD3's start_timesteps).
+    #[arg(long, default_value_t = 25_000)]
+    start_steps: usize,
+    /// Ant: observe the contact forces (Ant-v4: 111 dims, as D4RL's ant).
+    #[arg(long)]
+    use_contact_forces: Option<bool>,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// cpu, cuda or cuda:N (auto: cuda when available).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+/// Parses `--device auto|cpu|cuda[:N]`.
+pub fn parse_device(s: &str) -> Result<tch::Device> {
+    Ok(match s {
+        "cpu" => tch::Device::Cpu,
+        "auto" => tch::Device::cuda_if_available(),
+        "cuda" => tch::Device::Cuda(0),
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(n)) => tch::Device::Cuda(n),
+            _ => anyhow::bail!("--device: expected auto, cpu, cuda or cuda:N, got `{s}`"),
+        },
+    })
+}
+
+pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {
+    match cmd {
+        TrainOnlineCommand::Td3(a) => td3(a),
+    }
+}
+
+fn td3(a: &Td3Args) -> Result<()> {
+    anyhow::ensure!(a.steps > 0, "--steps: must be at least 1");
+    let device = parse_device(&a.device)?;
+    d3d_nn::set_threads(a.threads);
+    let opts = EnvOptions {
+        use_contact_forces: a.use_contact_forces,
+    };
+    d3d_mujoco::make(&a.env, &opts).context("--env")?;
+    let cfg = OnlineConfig {
+        env: a.env.clone(),
+        use_contact_forces: a.use_contact_forces,
+        steps: a.steps,
+        seed: a.seed,
+        eval_interval: a.eval_interval,
+        eval_episodes: a.eval_episodes,
+        checkpoint_interval: a.checkpoint_interval,
+        td3: Td3Config {
+            start_steps: a.start_steps,
+            ..Td3Config::default()
+        },
+    };
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let bar = ProgressBar::new(a.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} TD3 {msg} [{bar:30}] {human_pos}/{human_len} steps, {per_sec}, ETA {eta}",
+        )?
+        .progress_chars("=> "),
+    );
+    let make = || d3d_mujoco::make(&a.env, &opts);
+    let env_id = a.env.clone();
+    let records = train_td3(&cfg, &a.out, a.resume, device, &command, &make, &mut |p| {
+        bar.set_position(p.step as u64);
+        if p.step.is_multiple_of(1000) {
+            let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
+            bar.set_message(format!("{env_id} eval {eval}"));
+        }
+    })
+    .with_context(|| format!("--out {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "{} TD3 seed {}: {} checkpoints in {}",
+        a.env,
+        a.seed,
+        records.len(),
+        a.out.display()
+    );
+    for r in &records {
+        println!(
+            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}",
+            r.step,
+            r.eval_return_mean,
+            r.eval_return_ci95,
+            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}"))
+        );
+    }
+    Ok(())
+}

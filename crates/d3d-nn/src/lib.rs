@@ -1,0 +1,40 @@
+//! d3d-nn: the networks and algorithms of d3d on libtorch (tch 0.26; see
+//! ../shared/design/native-deps.md for why tch).
+//!
+//! - [`mlp`] — a plain MLP with parameters named by path (`l0`, `l1`, ...).
+//! - [`checkpoint`] — several VarStores in one safetensors file, written atomically.
+//! - [`replay`] — the transition replay buffer of online agents, saved for resume.
+//! - [`td3`] — TD3 (Fujimoto et al. 2018), the paper's TD3 baseline and d3d's data collector.
+//! - [`policy`] — a frozen deterministic actor as a batched [`d3d_core::Agent`].
+
+pub mod checkpoint;
+pub mod mlp;
+pub mod online;
+pub mod policy;
+pub mod replay;
+pub mod td3;
+
+/// Errors of the network code, each naming what failed.
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl NnError {
+    pub fn file(path: &std::path::Path, message: impl std::fmt::Display) -> Self {
+        Self::File {
+            path: path.display().to_string(),
+            message: message.to_string(),
+        }
+    }
+}
+
+/// Sets libtorch's intra-op thread count (reported by every benchmark).
+pub fn set_threads(n: usize) {
+    tch::set_num_threads(n.max(1) as i32);
+}

@@ -1,0 +1,408 @@
+//! Online TD3 training (sfujim/TD3 `main.py` protocol): uniform random actions for the first
+//! `start_steps`, then π(s) + N(0, σ·half-range) clipped to the bounds; one update per env step
+//! after `start_steps`; `not_done` is 0 only on `terminated` (a time limit bootstraps).
+//!
+//! A run folder holds `config.toml`, `metrics.jsonl` (namespaced keys: `eval/return_mean`,
+//! `train/critic_loss`, ...), `checkpoints.jsonl` (one line per saved policy with its evaluated
+//! return), `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
+//! networks, the replay buffer and the RNG) so a killed run resumes from its last checkpoint.
+//! What does not carry over on resume: Adam's moment estimates (tch does not expose them) and
+//! the episode in progress (the env restarts with a fresh reset).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use d3d_core::{
+    mean_ci, run_episodes, scores, Agent, DropConfig, DropModel, Env, EnvError, FrameDrop,
+};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use tch::Device;
+
+use crate::policy::{meta_path, PolicyMeta};
+use crate::replay::ReplayBuffer;
+use crate::td3::{rng, Td3, Td3Config, Td3Losses};
+use crate::NnError;
+
+/// Everything that defines an online run (saved as `config.toml`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OnlineConfig {
+    /// Gymnasium ID.
+    pub env: String,
+    /// Ant: the contact-force observation (Ant-v4: 111 dims, as D4RL's ant).
+    pub use_contact_forces: Option<bool>,
+    /// Total environment steps.
+    pub steps: usize,
+    pub seed: u64,
+    /// Evaluate (deterministic policy, no drops) every this many steps.
+    pub eval_interval: usize,
+    pub eval_episodes: usize,
+    /// Save a policy (and the resume state) every this many steps.
+    pub checkpoint_interval: usize,
+    pub td3: Td3Config,
+}
+
+/// What a progress callback sees.
+#[derive(Debug, Clone, Default)]
+pub struct Progress {
+    pub step: usize,
+    pub total: usize,
+    pub last_eval: Option<f64>,
+    pub episode_return: Option<f64>,
+    pub critic_loss: Option<f64>,
+}
+
+/// One line of `checkpoints.jsonl`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CheckpointRecord {
+    pub step: usize,
+    pub file: String,
+    pub eval_return_mean: f64,
+    pub eval_return_ci95: f64,
+    pub eval_normalized: Option<f64>,
+}
+
+/// Resume state (`state/state.json`).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ResumeState {
+    step: usize,
+    updates: usize,
+    episodes: usize,
+    rng: ChaCha8Rng,
+}
+
+/// Errors of a training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Nn(#[from] NnError),
+    #[error("env: {0}")]
+    Env(#[from] EnvError),
+    #[error("{path}: {message}")]
+    Run { path: String, message: String },
+}
+
+fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
+    TrainError::Run {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
+}
+
+/// Writes `text` to `path` through a temp file + rename.
+fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| run_err(dir, e))?;
+    tmp.write_all(text.as_bytes())
+        .map_err(|e| run_err(path, e))?;
+    tmp.persist(path).map_err(|e| run_err(path, e))?;
+    Ok(())
+}
+
+/// Appends one JSON line.
+fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| run_err(path, e))?;
+    writeln!(f, "{value}").map_err(|e| run_err(path, e))
+}
+
+/// Keeps only the lines of a JSONL file whose `step` is at most `step` (after a resume).
+fn truncate_jsonl(path: &Path, step: usize) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write_atomic(path, &kept)
+}
+
+/// The TD3 actor as a batched evaluation agent.
+struct Greedy<'a>(&'a Td3);
+
+impl Agent for Greedy<'_> {
+    fn reset(&mut self, _: &[u64], _: &[Vec<f64>]) -> Result<(), EnvError> {
+        Ok(())
+    }
+    fn act(
+        &mut self,
+        obs: &[Option<Vec<f64>>],
+        _: &[f64],
+        _: &[bool],
+    ) -> Result<Vec<Vec<f32>>, EnvError> {
+        let zero = vec![0.0; self.0.obs_dim];
+        let batch: Vec<Vec<f64>> = obs
+            .iter()
+            .map(|o| o.clone().unwrap_or_else(|| zero.clone()))
+            .collect();
+        self.0
+            .act(&batch)
+            .map_err(|e| EnvError::Invalid(format!("policy: {e}")))
+    }
+}
+
+/// Evaluation seeds, apart from the training episodes'.
+fn eval_seeds(n: usize) -> Vec<u64> {
+    (0..n as u64).map(|i| 1_000_000 + i).collect()
+}
+
+/// Deterministic evaluation without drops: per-episode returns.
+pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Vec<f64>, TrainError> {
+    let cfg = DropConfig {
+        model: DropModel::bernoulli(0.0),
+        seed: 0,
+    };
+    let mut wrapped = envs
+        .into_iter()
+        .map(|e| FrameDrop::new(e, cfg.clone()))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| TrainError::Env(EnvError::Invalid(e.to_string())))?;
+    let seeds = eval_seeds(wrapped.len());
+    let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| {})?;
+    Ok(res.iter().map(|r| r.drops.true_return).collect())
+}
+
+/// Trains TD3 online into `dir` (resuming from `dir/state` when `resume`). `make_env` builds
+/// one env of the task (called for the training env and the evaluation envs).
+pub fn train_td3<E: Env>(
+    cfg: &OnlineConfig,
+    dir: &Path,
+    resume: bool,
+    device: Device,
+    command: &str,
+    make_env: &dyn Fn() -> Result<E, EnvError>,
+    on_progress: &mut dyn FnMut(&Progress),
+) -> Result<Vec<CheckpointRecord>, TrainError> {
+    let state_dir = dir.join("state");
+    std::fs::create_dir_all(&state_dir).map_err(|e| run_err(&state_dir, e))?;
+    let config_path = dir.join("config.toml");
+    let metrics = dir.join("metrics.jsonl");
+    let ckpts = dir.join("checkpoints.jsonl");
+    let mut env = make_env()?;
+    let spec = env.spec().clone();
+    let mut td3 = Td3::new(
+        cfg.td3.clone(),
+        spec.obs_dim,
+        &spec.action_low,
+        &spec.action_high,
+        cfg.seed,
+        device,
+    )?;
+    let mut buffer = ReplayBuffer::new(spec.obs_dim, spec.act_dim, cfg.td3.buffer_size);
+    let mut rng = rng(cfg.seed);
+    let mut step = 0usize;
+    let mut episodes = 0usize;
+    let state_json = state_dir.join("state.json");
+    if resume && state_json.is_file() {
+        let saved: OnlineConfig = toml::from_str(
+            &std::fs::read_to_string(&config_path).map_err(|e| run_err(&config_path, e))?,
+        )
+        .map_err(|e| run_err(&config_path, format!("bad config ({e})")))?;
+        if saved.env != cfg.env || saved.seed != cfg.seed || saved.td3 != cfg.td3 {
+            return Err(run_err(
+                &config_path,
+                "the run folder holds a different run (env, seed or TD3 settings differ); use another --out",
+            ));
+        }
+        let st: ResumeState = serde_json::from_str(
+            &std::fs::read_to_string(&state_json).map_err(|e| run_err(&state_json, e))?,
+        )
+        .map_err(|e| run_err(&state_json, format!("bad resume state ({e})")))?;
+        td3.load(&state_dir.join("nets.safetensors"))?;
+        buffer = ReplayBuffer::load(
+            &state_dir.join("replay.safetensors"),
+            spec.obs_dim,
+            spec.act_dim,
+        )?;
+        td3.updates = st.updates;
+        rng = st.rng;
+        step = st.step;
+        episodes = st.episodes;
+        truncate_jsonl(&metrics, step)?;
+        truncate_jsonl(&ckpts, step)?;
+    } else if config_path.exists() && !resume {
+        return Err(run_err(
+            dir,
+            "already holds a run; pass --resume to continue it, or use another --out",
+        ));
+    }
+    write_atomic(
+        &config_path,
+        &toml::to_string(cfg).map_err(|e| run_err(&config_path, e))?,
+    )?;
+    let mut records: Vec<CheckpointRecord> = std::fs::read_to_string(&ckpts)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+
+    let half: Vec<f64> = spec
+        .action_low
+        .iter()
+        .zip(&spec.action_high)
+        .map(|(l, h)| 0.5 * f64::from(h - l))
+        .collect();
+    let std_normal = Normal::new(0.0, 1.0).map_err(|e| NnError::Invalid(e.to_string()))?;
+    let mut obs = env.reset(Some(cfg.seed.wrapping_add(episodes as u64)))?;
+    let mut ep_return = 0.0;
+    let mut last_eval = records.last().map(|r| r.eval_return_mean);
+    let mut losses = Td3Losses::default();
+    let mut recent_returns: Vec<f64> = Vec::new();
+    let t0 = Instant::now();
+    let start_step = step;
+    let mut progress = Progress {
+        step,
+        total: cfg.steps,
+        last_eval,
+        ..Default::default()
+    };
+    while step < cfg.steps {
+        let action: Vec<f32> = if step < cfg.td3.start_steps {
+            spec.action_low
+                .iter()
+                .zip(&spec.action_high)
+                .map(|(l, h)| if l < h { rng.random_range(*l..*h) } else { *l })
+                .collect()
+        } else {
+            let a = td3
+                .act(std::slice::from_ref(&obs))?
+                .pop()
+                .unwrap_or_default();
+            a.iter()
+                .enumerate()
+                .map(|(i, x)| {
+                    let noisy =
+                        f64::from(*x) + cfg.td3.expl_noise * half[i] * std_normal.sample(&mut rng);
+                    (noisy as f32).clamp(spec.action_low[i], spec.action_high[i])
+                })
+                .collect()
+        };
+        let st = env.step(&action)?;
+        buffer.push(&obs, &action, st.reward, &st.obs, st.terminated);
+        ep_return += st.reward;
+        step += 1;
+        if st.terminated || st.truncated {
+            episodes += 1;
+            recent_returns.push(ep_return);
+            progress.episode_return = Some(ep_return);
+            ep_return = 0.0;
+            obs = env.reset(None)?;
+        } else {
+            obs = st.obs;
+        }
+        if step >= cfg.td3.start_steps {
+            if let Some(batch) = buffer.sample(cfg.td3.batch_size, &mut rng) {
+                let l = td3.update(&batch)?;
+                losses = Td3Losses {
+                    critic: l.critic,
+                    actor: l.actor.or(losses.actor),
+                };
+            }
+        }
+        if step.is_multiple_of(cfg.eval_interval.max(1)) || step == cfg.steps {
+            let envs = (0..cfg.eval_episodes.max(1))
+                .map(|_| make_env())
+                .collect::<Result<Vec<_>, _>>()?;
+            let returns = evaluate(&td3, envs)?;
+            let r = mean_ci(&returns);
+            let norm = scores::normalized_score(&spec.id, r.mean);
+            last_eval = Some(r.mean);
+            let train_mean = if recent_returns.is_empty() {
+                None
+            } else {
+                Some(recent_returns.iter().sum::<f64>() / recent_returns.len() as f64)
+            };
+            recent_returns.clear();
+            let elapsed = t0.elapsed().as_secs_f64();
+            append_jsonl(
+                &metrics,
+                &serde_json::json!({
+                    "step": step,
+                    "episodes": episodes,
+                    "eval/return_mean": r.mean,
+                    "eval/return_ci95": r.ci95,
+                    "eval/normalized": norm,
+                    "train/episode_return": train_mean,
+                    "train/critic_loss": losses.critic,
+                    "train/actor_loss": losses.actor,
+                    "time/elapsed_s": elapsed,
+                    "time/steps_per_sec": (step - start_step) as f64 / elapsed.max(1e-9),
+                }),
+            )?;
+            if step.is_multiple_of(cfg.checkpoint_interval.max(1)) || step == cfg.steps {
+                let file = format!("policy_{step:07}.safetensors");
+                let weights = dir.join(&file);
+                td3.save_actor(&weights)?;
+                let meta = PolicyMeta {
+                    env: spec.id.clone(),
+                    use_contact_forces: cfg.use_contact_forces,
+                    obs_dim: spec.obs_dim,
+                    act_dim: spec.act_dim,
+                    hidden: cfg.td3.hidden.clone(),
+                    action_low: spec.action_low.clone(),
+                    action_high: spec.action_high.clone(),
+                    step,
+                    seed: cfg.seed,
+                    eval_return: Some(r.mean),
+                    command: command.to_string(),
+                };
+                let mp = meta_path(&weights);
+                write_atomic(
+                    &mp,
+                    &serde_json::to_string_pretty(&meta).map_err(|e| run_err(&mp, e))?,
+                )?;
+                let rec = CheckpointRecord {
+                    step,
+                    file,
+                    eval_return_mean: r.mean,
+                    eval_return_ci95: r.ci95,
+                    eval_normalized: norm,
+                };
+                append_jsonl(
+                    &ckpts,
+                    &serde_json::to_value(&rec).map_err(|e| run_err(&ckpts, e))?,
+                )?;
+                records.push(rec);
+                // resume state last: a kill before this line resumes from the previous one
+                td3.save(&state_dir.join("nets.safetensors"))?;
+                buffer.save(&state_dir.join("replay.safetensors"))?;
+                let st = ResumeState {
+                    step,
+                    updates: td3.updates,
+                    episodes,
+                    rng: rng.clone(),
+                };
+                write_atomic(
+                    &state_json,
+                    &serde_json::to_string(&st).map_err(|e| run_err(&state_json, e))?,
+                )?;
+            }
+        }
+        progress.step = step;
+        progress.last_eval = last_eval;
+        progress.critic_loss = Some(losses.critic);
+        on_progress(&progress);
+    }
+    Ok(records)
+}
+
+/// The checkpoint records of a finished or running run folder.
+pub fn read_checkpoints(dir: &Path) -> Result<Vec<CheckpointRecord>, TrainError> {
+    let p: PathBuf = dir.join("checkpoints.jsonl");
+    let text = std::fs::read_to_string(&p).map_err(|e| run_err(&p, e))?;
+    text.lines()
+        .map(|l| serde_json::from_str(l).map_err(|e| run_err(&p, e)))
+        .collect()
+}

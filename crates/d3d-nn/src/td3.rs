@@ -1,0 +1,382 @@
+//! TD3: Twin Delayed Deep Deterministic policy gradient (Fujimoto, van Hoof & Meger, ICML 2018,
+//! "Addressing Function Approximation Error in Actor-Critic Methods"; defaults from the
+//! authors' reference code, sfujim/TD3 `main.py`/`TD3.py`):
+//! - twin critics Q1, Q2; the target is r + γ·not_done·min(Q1', Q2')(s', ã) (clipped double Q);
+//! - target policy smoothing: ã = clip(π'(s') + clip(N(0, σ̃), −c, c), low, high);
+//! - delayed updates: the actor (−Q1(s, π(s))) and both target nets (Polyak τ) every d steps.
+//!
+//! TD3 is the paper's TD3 baseline (trained without drops, frozen, evaluated under drops seeing
+//! the last received observation) and the behaviour policy of d3d's own datasets.
+
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint;
+use crate::mlp::Mlp;
+use crate::replay::TransitionBatch;
+use crate::NnError;
+
+/// TD3 hyper-parameters (sfujim/TD3 defaults; the D3D paper trains its TD3 baseline with them).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct Td3Config {
+    /// Hidden layer widths of actor and each critic.
+    pub hidden: Vec<i64>,
+    /// Adam learning rate of actor and critics.
+    pub lr: f64,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Polyak averaging of the target nets.
+    pub tau: f64,
+    /// Target policy smoothing noise σ̃, as a fraction of the action half-range.
+    pub policy_noise: f64,
+    /// Clip c of the smoothing noise, as a fraction of the action half-range.
+    pub noise_clip: f64,
+    /// Actor and target updates every `policy_freq` critic updates.
+    pub policy_freq: usize,
+    /// Exploration noise σ while collecting, as a fraction of the action half-range.
+    pub expl_noise: f64,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Uniform random actions for the first steps (no updates before).
+    pub start_steps: usize,
+    /// Replay buffer capacity.
+    pub buffer_size: usize,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            lr: 3e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_freq: 2,
+            expl_noise: 0.1,
+            batch_size: 256,
+            start_steps: 25_000,
+            buffer_size: 1_000_000,
+        }
+    }
+}
+
+/// The deterministic actor π(s) = mid + half · tanh(MLP(s)).
+#[derive(Debug)]
+pub struct Actor {
+    net: Mlp,
+    mid: Tensor,
+    half: Tensor,
+}
+
+impl Actor {
+    pub fn new(p: nn::Path, obs_dim: usize, low: &[f32], high: &[f32], hidden: &[i64]) -> Self {
+        let mut dims = vec![obs_dim as i64];
+        dims.extend_from_slice(hidden);
+        dims.push(low.len() as i64);
+        let mid: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (l + h)).collect();
+        let half: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (h - l)).collect();
+        let device = p.device();
+        Self {
+            net: Mlp::new(p, &dims),
+            mid: Tensor::from_slice(&mid).to_device(device),
+            half: Tensor::from_slice(&half).to_device(device),
+        }
+    }
+}
+
+impl Module for Actor {
+    /// obs: [batch, obs_dim] -> actions [batch, act_dim] within [low, high]
+    fn forward(&self, obs: &Tensor) -> Tensor {
+        self.net.forward(obs).tanh() * &self.half + &self.mid
+    }
+}
+
+/// Twin critics Q1(s, a), Q2(s, a).
+#[derive(Debug)]
+pub struct Critic {
+    q1: Mlp,
+    q2: Mlp,
+}
+
+impl Critic {
+    pub fn new(p: nn::Path, obs_dim: usize, act_dim: usize, hidden: &[i64]) -> Self {
+        let mut dims = vec![(obs_dim + act_dim) as i64];
+        dims.extend_from_slice(hidden);
+        dims.push(1);
+        Self {
+            q1: Mlp::new(&p / "q1", &dims),
+            q2: Mlp::new(&p / "q2", &dims),
+        }
+    }
+
+    /// obs: [batch, obs_dim], actions: [batch, act_dim] -> (Q1, Q2), each [batch, 1]
+    pub fn forward(&self, obs: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
+        let x = Tensor::cat(&[obs, actions], 1);
+        (self.q1.forward(&x), self.q2.forward(&x))
+    }
+
+    /// Q1 only (the actor's objective).
+    pub fn q1(&self, obs: &Tensor, actions: &Tensor) -> Tensor {
+        self.q1.forward(&Tensor::cat(&[obs, actions], 1))
+    }
+}
+
+/// Losses of one update (the actor loss only on delayed steps).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Td3Losses {
+    pub critic: f64,
+    pub actor: Option<f64>,
+}
+
+/// A TD3 learner: the four networks, their optimizers and the update counter.
+pub struct Td3 {
+    pub cfg: Td3Config,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    device: Device,
+    pub actor_vs: nn::VarStore,
+    pub actor: Actor,
+    actor_target_vs: nn::VarStore,
+    actor_target: Actor,
+    critic_vs: nn::VarStore,
+    critic: Critic,
+    critic_target_vs: nn::VarStore,
+    critic_target: Critic,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    half: Tensor,
+    low: Tensor,
+    high: Tensor,
+    pub updates: usize,
+}
+
+impl Td3 {
+    /// Fresh networks; libtorch's generator is seeded with `seed` first, so the initial
+    /// weights are a function of the seed.
+    pub fn new(
+        cfg: Td3Config,
+        obs_dim: usize,
+        low: &[f32],
+        high: &[f32],
+        seed: u64,
+        device: Device,
+    ) -> Result<Self, NnError> {
+        if low.len() != high.len() || low.is_empty() {
+            return Err(NnError::Invalid(
+                "action bounds must be non-empty and equal length".into(),
+            ));
+        }
+        tch::manual_seed(seed as i64);
+        let act_dim = low.len();
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Actor::new(actor_vs.root() / "pi", obs_dim, low, high, &cfg.hidden);
+        let mut actor_target_vs = nn::VarStore::new(device);
+        let actor_target = Actor::new(
+            actor_target_vs.root() / "pi",
+            obs_dim,
+            low,
+            high,
+            &cfg.hidden,
+        );
+        actor_target_vs.copy(&actor_vs)?;
+        let critic_vs = nn::VarStore::new(device);
+        let critic = Critic::new(critic_vs.root() / "q", obs_dim, act_dim, &cfg.hidden);
+        let mut critic_target_vs = nn::VarStore::new(device);
+        let critic_target =
+            Critic::new(critic_target_vs.root() / "q", obs_dim, act_dim, &cfg.hidden);
+        critic_target_vs.copy(&critic_vs)?;
+        let actor_opt = nn::Adam::default().build(&actor_vs, cfg.lr)?;
+        let critic_opt = nn::Adam::default().build(&critic_vs, cfg.lr)?;
+        let half: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (h - l)).collect();
+        Ok(Self {
+            cfg,
+            obs_dim,
+            act_dim,
+            device,
+            actor_vs,
+            actor,
+            actor_target_vs,
+            actor_target,
+            critic_vs,
+            critic,
+            critic_target_vs,
+            critic_target,
+            actor_opt,
+            critic_opt,
+            half: Tensor::from_slice(&half).to_device(device),
+            low: Tensor::from_slice(low).to_device(device),
+            high: Tensor::from_slice(high).to_device(device),
+            updates: 0,
+        })
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// Deterministic actions for a batch: obs [N][obs_dim] -> [N][act_dim].
+    pub fn act(&self, obs: &[Vec<f64>]) -> Result<Vec<Vec<f32>>, NnError> {
+        crate::policy::actor_forward(&self.actor, obs, self.obs_dim, self.device)
+    }
+
+    /// One TD3 update from a mini-batch.
+    pub fn update(&mut self, b: &TransitionBatch) -> Result<Td3Losses, NnError> {
+        let d = self.device;
+        let (obs, act, rew, next, nd) = (
+            b.obs.to_device(d),
+            b.actions.to_device(d),
+            b.rewards.to_device(d),
+            b.next_obs.to_device(d),
+            b.not_done.to_device(d),
+        );
+        let target = tch::no_grad(|| {
+            let noise = (act.randn_like() * self.cfg.policy_noise * &self.half)
+                .maximum(&(-self.cfg.noise_clip * &self.half))
+                .minimum(&(self.cfg.noise_clip * &self.half));
+            let next_a = (self.actor_target.forward(&next) + noise)
+                .maximum(&self.low)
+                .minimum(&self.high);
+            let (t1, t2) = self.critic_target.forward(&next, &next_a);
+            &rew + nd * self.cfg.gamma * t1.minimum(&t2)
+        });
+        let (q1, q2) = self.critic.forward(&obs, &act);
+        let critic_loss =
+            q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
+        self.critic_opt.zero_grad();
+        critic_loss.backward();
+        self.critic_opt.step();
+        self.updates += 1;
+        let mut losses = Td3Losses {
+            critic: critic_loss.double_value(&[]),
+            actor: None,
+        };
+        if self.updates.is_multiple_of(self.cfg.policy_freq.max(1)) {
+            let actor_loss = -self
+                .critic
+                .q1(&obs, &self.actor.forward(&obs))
+                .mean(Kind::Float);
+            self.actor_opt.zero_grad();
+            actor_loss.backward();
+            self.actor_opt.step();
+            losses.actor = Some(actor_loss.double_value(&[]));
+            soft_update(&mut self.critic_target_vs, &self.critic_vs, self.cfg.tau);
+            soft_update(&mut self.actor_target_vs, &self.actor_vs, self.cfg.tau);
+        }
+        Ok(losses)
+    }
+
+    /// Saves all four networks (resume state) atomically.
+    pub fn save(&self, path: &Path) -> Result<(), NnError> {
+        checkpoint::save(
+            path,
+            &[
+                ("actor", &self.actor_vs),
+                ("actor_target", &self.actor_target_vs),
+                ("critic", &self.critic_vs),
+                ("critic_target", &self.critic_target_vs),
+            ],
+        )
+    }
+
+    /// Loads all four networks saved by [`Td3::save`]. Adam's moments restart from zero (tch
+    /// does not expose the optimizer state).
+    pub fn load(&mut self, path: &Path) -> Result<(), NnError> {
+        checkpoint::load(
+            path,
+            &mut [
+                ("actor", &mut self.actor_vs),
+                ("actor_target", &mut self.actor_target_vs),
+                ("critic", &mut self.critic_vs),
+                ("critic_target", &mut self.critic_target_vs),
+            ],
+        )
+    }
+
+    /// Saves the actor alone (a shippable policy).
+    pub fn save_actor(&self, path: &Path) -> Result<(), NnError> {
+        checkpoint::save(path, &[("actor", &self.actor_vs)])
+    }
+}
+
+/// target ← τ·source + (1 − τ)·target, variable by variable (matched by name).
+pub fn soft_update(target: &mut nn::VarStore, source: &nn::VarStore, tau: f64) {
+    let src = source.variables();
+    tch::no_grad(|| {
+        for (name, mut t) in target.variables() {
+            if let Some(s) = src.get(&name) {
+                t.copy_(&(s * tau + &t * (1.0 - tau)));
+            }
+        }
+    });
+}
+
+/// A seeded RNG for exploration noise and sampling.
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0x7d3_0000)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::ReplayBuffer;
+
+    #[test]
+    fn soft_update_is_polyak_averaging() {
+        let a = nn::VarStore::new(Device::Cpu);
+        let _la = nn::linear(a.root() / "l", 2, 2, Default::default());
+        let mut b = nn::VarStore::new(Device::Cpu);
+        let _lb = nn::linear(b.root() / "l", 2, 2, Default::default());
+        let before: Vec<f32> = Vec::try_from(b.variables()["l.weight"].flatten(0, -1)).expect("v");
+        let src: Vec<f32> = Vec::try_from(a.variables()["l.weight"].flatten(0, -1)).expect("v");
+        soft_update(&mut b, &a, 0.25);
+        let after: Vec<f32> = Vec::try_from(b.variables()["l.weight"].flatten(0, -1)).expect("v");
+        for ((x, s), y) in before.iter().zip(&src).zip(&after) {
+            assert!((0.25 * s + 0.75 * x - y).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn critic_fits_a_fixed_bandit_and_actor_climbs_it() {
+        // One-step task: r = -(a - 0.5)^2, every transition terminal, so Q(s, a) = r and the
+        // best action is 0.5. After training, the critic's error is small and π(s) ≈ 0.5.
+        let mut rng = rng(0);
+        let mut buf = ReplayBuffer::new(1, 1, 10_000);
+        for _ in 0..2000 {
+            let a: f32 = rand::Rng::random_range(&mut rng, -1.0..1.0);
+            buf.push(
+                &[0.0],
+                &[a],
+                -f64::from((a - 0.5) * (a - 0.5)),
+                &[0.0],
+                true,
+            );
+        }
+        let cfg = Td3Config {
+            hidden: vec![32, 32],
+            lr: 3e-3,
+            batch_size: 128,
+            ..Td3Config::default()
+        };
+        let mut td3 = Td3::new(cfg, 1, &[-1.0], &[1.0], 0, Device::Cpu).expect("td3");
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..1500 {
+            let batch = buf.sample(128, &mut rng).expect("batch");
+            let l = td3.update(&batch).expect("update");
+            first.get_or_insert(l.critic);
+            last = l.critic;
+        }
+        assert!(
+            last < 0.1 * first.unwrap_or(f64::NAN),
+            "critic loss {first:?} -> {last}"
+        );
+        let a = td3.act(&[vec![0.0]]).expect("act")[0][0];
+        assert!((a - 0.5).abs() < 0.1, "π(s) = {a}");
+    }
+}
