@@ -77,7 +77,7 @@ fn policies_dir() -> PathBuf {
 }
 
 /// `--policy`: `random`, a shipped level (`expert`, `medium`) of the env, or a policy file.
-fn resolve_policy(policy: &str, env: &str) -> Option<PathBuf> {
+pub(crate) fn resolve_policy(policy: &str, env: &str) -> Option<PathBuf> {
     match policy {
         "random" => None,
         "expert" | "medium" => Some(

@@ -7,6 +7,7 @@
 //! and the problem, with exit code 2 (clap's usage errors also exit 2).
 
 mod bench;
+mod collect;
 mod dataset;
 mod eval;
 mod out;
@@ -42,6 +43,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Evaluate a policy under frame drops: returns, normalized scores, drop statistics.
     Eval(eval::EvalArgs),
+    /// Make a D4RL-layout dataset by rolling a policy out (expert, medium, random, a file).
+    Collect(collect::CollectArgs),
     /// Inspect offline datasets (D4RL HDF5 files, Minari dataset folders).
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -59,6 +62,7 @@ fn main() -> ExitCode {
         Command::Envs(a) => eval::envs(&a),
         Command::Replay(a) => replay::run(&a),
         Command::Eval(a) => eval::run(&a),
+        Command::Collect(a) => collect::run(&a),
         Command::Dataset(c) => dataset::run(&c),
         Command::TrainOnline(c) => train_online::run(&c),
         Command::Bench(c) => bench::run(&c),

@@ -1,0 +1,271 @@
+//! `d3d collect`: D4RL-layout datasets made by rolling a policy out (reference-facts.md,
+//! "Datasets": D4RL's MuJoCo data are rollouts of online agents; `medium-expert` is medium +
+//! expert concatenated). Episodes run batched over vectorized envs (one policy forward for all
+//! envs per step, the simulators stepped in parallel) and are written in a fixed order, so the
+//! same seed gives identical arrays. Output keys: observations, actions, rewards, terminals,
+//! timeouts, next_observations, infos/qpos, infos/qvel, metadata/* (env, policy, seed, noise,
+//! d3d version). The last episode is cut at `--transitions` (kept, read back as truncated).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use d3d_core::dataset::{Array, ArrayData, MetaValue};
+use d3d_core::{Dataset, Env};
+use d3d_mujoco::{EnvOptions, MujocoTask};
+use d3d_nn::policy::ActorPolicy;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
+
+#[derive(Args)]
+pub struct CollectArgs {
+    /// Gymnasium ID of the task.
+    #[arg(long)]
+    env: String,
+    /// `expert`, `medium` (shipped TD3 policies of the env), `random`, or a policy file.
+    #[arg(long, default_value = "expert")]
+    policy: String,
+    /// Comma-separated policies whose datasets are concatenated (e.g. `medium,expert` makes
+    /// medium-expert); each contributes --transitions. Overrides --policy.
+    #[arg(long, value_delimiter = ',')]
+    mix: Vec<String>,
+    /// Transitions per policy.
+    #[arg(long, default_value_t = 1_000_000)]
+    transitions: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Gaussian action noise σ, as a fraction of the action half-range (clipped to the bounds).
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Ant: the contact-force observation (Ant-v4: 111 dims, as D4RL's ant).
+    #[arg(long)]
+    use_contact_forces: Option<bool>,
+    /// Output HDF5 file (written atomically).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The transitions of one episode in progress.
+#[derive(Default)]
+struct Episode {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    rew: Vec<f32>,
+    term: Vec<bool>,
+    timeout: Vec<bool>,
+    next: Vec<f32>,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+}
+
+impl Episode {
+    fn len(&self) -> usize {
+        self.rew.len()
+    }
+
+    /// Appends the first `n` transitions of `other`.
+    fn extend(&mut self, other: &Episode, n: usize, dims: (usize, usize, usize, usize)) {
+        let (o, a, q, v) = dims;
+        self.obs.extend_from_slice(&other.obs[..n * o]);
+        self.act.extend_from_slice(&other.act[..n * a]);
+        self.rew.extend_from_slice(&other.rew[..n]);
+        self.term.extend_from_slice(&other.term[..n]);
+        self.timeout.extend_from_slice(&other.timeout[..n]);
+        self.next.extend_from_slice(&other.next[..n * o]);
+        self.qpos.extend_from_slice(&other.qpos[..n * q]);
+        self.qvel.extend_from_slice(&other.qvel[..n * v]);
+    }
+}
+
+fn f32s(x: &[f64]) -> impl Iterator<Item = f32> + '_ {
+    x.iter().map(|v| *v as f32)
+}
+
+/// Rolls `policy` (None: uniform random) out until `n` transitions are collected.
+fn collect_one(
+    args: &CollectArgs,
+    opts: &EnvOptions,
+    policy: Option<&ActorPolicy>,
+    seed: u64,
+    bar: &ProgressBar,
+) -> Result<(Episode, (usize, usize, usize, usize))> {
+    let n_envs = args.envs.max(1);
+    let mut envs: Vec<Box<dyn MujocoTask>> = (0..n_envs)
+        .map(|_| d3d_mujoco::make(&args.env, opts))
+        .collect::<Result<_, _>>()
+        .context("--env")?;
+    let spec = envs[0].spec().clone();
+    let st0 = envs[0].get_state();
+    let dims = (spec.obs_dim, spec.act_dim, st0.qpos.len(), st0.qvel.len());
+    let mut next_seed = seed.wrapping_mul(1_000_003);
+    let mut obs = Vec::with_capacity(n_envs);
+    for e in envs.iter_mut() {
+        obs.push(e.reset(Some(next_seed))?);
+        next_seed += 1;
+    }
+    let mut rngs: Vec<ChaCha8Rng> = (0..n_envs as u64)
+        .map(|i| ChaCha8Rng::seed_from_u64(seed ^ (0xc011_ec70 + i)))
+        .collect();
+    let normal = Normal::new(0.0, 1.0)?;
+    let half: Vec<f64> = spec
+        .action_low
+        .iter()
+        .zip(&spec.action_high)
+        .map(|(l, h)| 0.5 * f64::from(h - l))
+        .collect();
+    let mut eps: Vec<Episode> = (0..n_envs).map(|_| Episode::default()).collect();
+    let mut out = Episode::default();
+    while out.len() < args.transitions {
+        let mut actions: Vec<Vec<f32>> = match policy {
+            Some(p) => p.act_batch(&obs)?,
+            None => rngs
+                .iter_mut()
+                .map(|r| {
+                    spec.action_low
+                        .iter()
+                        .zip(&spec.action_high)
+                        .map(|(l, h)| if l < h { r.random_range(*l..*h) } else { *l })
+                        .collect()
+                })
+                .collect(),
+        };
+        if args.noise > 0.0 {
+            for (a, r) in actions.iter_mut().zip(rngs.iter_mut()) {
+                for (i, x) in a.iter_mut().enumerate() {
+                    let y = f64::from(*x) + args.noise * half[i] * normal.sample(r);
+                    *x = (y as f32).clamp(spec.action_low[i], spec.action_high[i]);
+                }
+            }
+        }
+        let states: Vec<_> = envs.iter().map(|e| e.get_state()).collect();
+        let steps = envs
+            .par_iter_mut()
+            .zip(actions.par_iter())
+            .map(|(e, a)| e.step(a))
+            .collect::<Result<Vec<_>, _>>()?;
+        for (i, st) in steps.into_iter().enumerate() {
+            let ep = &mut eps[i];
+            ep.obs.extend(f32s(&obs[i]));
+            ep.act.extend_from_slice(&actions[i]);
+            ep.rew.push(st.reward as f32);
+            ep.term.push(st.terminated);
+            ep.timeout.push(st.truncated && !st.terminated);
+            ep.next.extend(f32s(&st.obs));
+            ep.qpos.extend_from_slice(&states[i].qpos);
+            ep.qvel.extend_from_slice(&states[i].qvel);
+            if st.terminated || st.truncated {
+                let room = args.transitions - out.len().min(args.transitions);
+                let take = ep.len().min(room);
+                out.extend(ep, take, dims);
+                bar.inc(take as u64);
+                *ep = Episode::default();
+                obs[i] = envs[i].reset(Some(next_seed))?;
+                next_seed += 1;
+            } else {
+                obs[i] = st.obs;
+            }
+        }
+    }
+    Ok((out, dims))
+}
+
+pub fn run(args: &CollectArgs) -> Result<()> {
+    anyhow::ensure!(args.transitions > 0, "--transitions: must be at least 1");
+    anyhow::ensure!(
+        args.noise.is_finite() && args.noise >= 0.0,
+        "--noise: must be a number >= 0, got {}",
+        args.noise
+    );
+    let opts = EnvOptions {
+        use_contact_forces: args.use_contact_forces,
+    };
+    let probe = d3d_mujoco::make(&args.env, &opts).context("--env")?;
+    let spec = probe.spec().clone();
+    let parts: Vec<String> = if args.mix.is_empty() {
+        vec![args.policy.clone()]
+    } else {
+        args.mix.clone()
+    };
+    let bar = ProgressBar::new((parts.len() * args.transitions) as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} collect {msg} [{bar:30}] {human_pos}/{human_len} transitions, {per_sec}, ETA {eta}",
+        )?
+        .progress_chars("=> "),
+    );
+    let mut all = Episode::default();
+    let mut dims = (spec.obs_dim, spec.act_dim, 0, 0);
+    for (j, name) in parts.iter().enumerate() {
+        bar.set_message(format!("{} {name}", args.env));
+        let path = crate::eval::resolve_policy(name, &args.env);
+        let policy = path
+            .as_deref()
+            .map(|p| {
+                ActorPolicy::load(p, tch::Device::Cpu)
+                    .with_context(|| format!("--policy {}", p.display()))
+            })
+            .transpose()?;
+        if let Some(p) = &policy {
+            anyhow::ensure!(
+                p.meta.obs_dim == spec.obs_dim && p.meta.act_dim == spec.act_dim,
+                "--policy {name}: made for {} ({}/{} dims), not {} ({}/{})",
+                p.meta.env,
+                p.meta.obs_dim,
+                p.meta.act_dim,
+                spec.id,
+                spec.obs_dim,
+                spec.act_dim
+            );
+        }
+        let (part, d) = collect_one(args, &opts, policy.as_ref(), args.seed + j as u64, &bar)?;
+        dims = d;
+        let n = part.len();
+        all.extend(&part, n, dims);
+    }
+    bar.finish_and_clear();
+    let (o, a, q, v) = dims;
+    let n = all.len();
+    let mut ds = Dataset::new(o, a, all.obs, all.act, all.rew, all.term, all.timeout)?;
+    ds.next_observations = Some(all.next);
+    ds.infos.insert(
+        "qpos".into(),
+        Array::new(vec![n, q], ArrayData::F64(all.qpos))?,
+    );
+    ds.infos.insert(
+        "qvel".into(),
+        Array::new(vec![n, v], ArrayData::F64(all.qvel))?,
+    );
+    let mut meta = BTreeMap::new();
+    meta.insert("env".to_string(), MetaValue::Str(args.env.clone()));
+    meta.insert("policy".to_string(), MetaValue::Str(parts.join(",")));
+    meta.insert("seed".to_string(), MetaValue::Int(args.seed as i64));
+    meta.insert("noise".to_string(), MetaValue::Float(args.noise));
+    meta.insert(
+        "d3d_version".to_string(),
+        MetaValue::Str(env!("CARGO_PKG_VERSION").to_string()),
+    );
+    if let Some(c) = args.use_contact_forces {
+        meta.insert("use_contact_forces".to_string(), MetaValue::Bool(c));
+    }
+    ds.metadata = meta;
+    d3d_data::write_d4rl(&args.out, &ds)
+        .with_context(|| format!("--out {}", args.out.display()))?;
+    let s = ds.stats();
+    println!(
+        "{}: {} transitions, {} episodes, return {:.1} ± {:.1} -> {}",
+        args.env,
+        s.transitions,
+        s.episodes,
+        s.return_mean,
+        s.return_std,
+        args.out.display()
+    );
+    Ok(())
+}
