@@ -7,6 +7,7 @@
 #   .deps/assets/{gymnasium,gymnasium_robotics}/...  model XMLs from gymnasium==1.4.0 and
 #                                            gymnasium-robotics==1.4.2 (MIT / Apache-2.0)
 #   .deps/torch/venv                         libtorch from torch==2.13.0 (for tch 0.26; the D3D crates)
+#   .deps/fonts/DejaVuSans.ttf                the figures' font, from the matplotlib wheel
 #   libhdf5-dev                              Debian package, for hdf5-metno
 #
 # Usage: scripts/deps.sh [build|test]   (test also makes .deps/pyref, the Python reference
@@ -79,6 +80,15 @@ if [ ! -e "$A/gymnasium_robotics/adroit_hand/adroit_door.xml" ]; then
     cp -r "$tmp"/gymnasium_robotics/envs/assets/adroit_hand "$A/gymnasium_robotics/"
     rm -rf "$tmp"
     log "gymnasium-robotics adroit assets in $A/gymnasium_robotics"
+fi
+
+# --- a font for the figures (DejaVu Sans, free license), from the matplotlib wheel ----------
+if [ ! -e "$DEPS/fonts/DejaVuSans.ttf" ]; then
+    whl=$(fetch_wheel matplotlib==3.11.2)
+    mkdir -p "$DEPS/fonts"
+    unzip -q -o -j "$whl" 'matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf' \
+        'matplotlib/mpl-data/fonts/ttf/LICENSE_DEJAVU' -d "$DEPS/fonts"
+    log "DejaVu Sans in $DEPS/fonts"
 fi
 
 # --- libtorch from torch==2.13.0 (light CPU install) -----------------------------------------

@@ -11,6 +11,7 @@ mod collect;
 mod dataset;
 mod eval;
 mod out;
+mod plot;
 mod replay;
 mod train_online;
 
@@ -45,6 +46,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Make a D4RL-layout dataset by rolling a policy out (expert, medium, random, a file).
     Collect(collect::CollectArgs),
+    /// Figures: normalized score vs drop rate per method, with 95% CI bands (PNG or SVG).
+    Plot(plot::PlotArgs),
     /// Inspect offline datasets (D4RL HDF5 files, Minari dataset folders).
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => eval::run(&a),
         Command::Collect(a) => collect::run(&a),
         Command::Dataset(c) => dataset::run(&c),
+        Command::Plot(a) => plot::run(&a),
         Command::TrainOnline(c) => train_online::run(&c),
         Command::Bench(c) => bench::run(&c),
     };

@@ -179,3 +179,60 @@ fn unknown_env_is_rejected() {
         &["--env", "Nope-v0"],
     );
 }
+
+#[test]
+fn plot_writes_png_and_svg_and_rejects_bad_input() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let res = dir.path().join("r.json");
+    let out = d3d(&[
+        "eval",
+        "--env",
+        "Hopper-v4",
+        "--episodes",
+        "2",
+        "--drop-rates",
+        "0,0.4,0.8",
+        "--json",
+        res.to_str().expect("path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let png = dir.path().join("f.png");
+    let svg = dir.path().join("f.svg");
+    let out = d3d(&[
+        "plot",
+        res.to_str().expect("path"),
+        "--out",
+        png.to_str().expect("path"),
+        "--out",
+        svg.to_str().expect("path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&png).expect("png");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let text = std::fs::read_to_string(&svg).expect("svg");
+    assert!(text.contains("drop rate") && text.contains("Hopper-v4") && text.contains("random"));
+
+    let bogus = write(dir.path(), "bogus.json", "{\"hello\": 1}");
+    assert_bad_input(
+        &d3d(&["plot", &bogus, "--out", png.to_str().expect("path")]),
+        &["bogus.json"],
+    );
+    let gif = dir.path().join("f.gif");
+    assert_bad_input(
+        &d3d(&[
+            "plot",
+            res.to_str().expect("path"),
+            "--out",
+            gif.to_str().expect("path"),
+        ]),
+        &["f.gif", ".png or .svg"],
+    );
+}

@@ -1,0 +1,241 @@
+//! `d3d plot RESULTS.json ... --out FILE.png|FILE.svg`: normalized score vs drop rate, one line
+//! per method (algorithm × estimation) with its 95% confidence band, titled by task and dataset —
+//! the layout of the D3D paper's Fig. 4. Reads the JSON `d3d eval` writes.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use plotters::prelude::*;
+use serde::Deserialize;
+
+/// DejaVu Sans (free license), embedded so figures render the same everywhere.
+static FONT: &[u8] = include_bytes!(env!("D3D_FONT"));
+
+#[derive(Args)]
+pub struct PlotArgs {
+    /// Results files written by `d3d eval --json` (one or more methods each).
+    #[arg(required = true)]
+    results: Vec<PathBuf>,
+    /// Output files; the extension picks the format (.png or .svg). Repeatable.
+    #[arg(long, required = true)]
+    out: Vec<PathBuf>,
+    /// Figure title (default: the task and the dataset of the results).
+    #[arg(long)]
+    title: Option<String>,
+    /// Plot raw returns instead of D4RL normalized scores.
+    #[arg(long)]
+    raw: bool,
+}
+
+#[derive(Deserialize)]
+struct ResultsFile {
+    env: String,
+    #[serde(default)]
+    algo: Option<String>,
+    #[serde(default)]
+    dataset: Option<String>,
+    #[serde(default)]
+    label: Option<String>,
+    results: Vec<Setting>,
+}
+
+#[derive(Deserialize)]
+struct Setting {
+    drop_rate: f64,
+    estimation: String,
+    return_mean: f64,
+    return_ci95: f64,
+    normalized_mean: Option<f64>,
+    normalized_ci95: Option<f64>,
+}
+
+/// One line of the figure: (drop rate, mean, CI half-width) sorted by drop rate.
+struct Series {
+    label: String,
+    points: Vec<(f64, f64, f64)>,
+}
+
+fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
+    let mut series: Vec<Series> = Vec::new();
+    let mut titles: Vec<String> = Vec::new();
+    for path in &args.results {
+        let f = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("results file {f}: cannot read"))?;
+        let r: ResultsFile = serde_json::from_str(&text)
+            .with_context(|| format!("results file {f}: not a d3d eval results file"))?;
+        let title = match &r.dataset {
+            Some(d) => format!("{} — {d}", r.env),
+            None => r.env.clone(),
+        };
+        if !titles.contains(&title) {
+            titles.push(title);
+        }
+        let algo = r
+            .label
+            .clone()
+            .or(r.algo.clone())
+            .unwrap_or_else(|| "policy".into());
+        let mut estimations: Vec<&str> = r.results.iter().map(|s| s.estimation.as_str()).collect();
+        estimations.dedup();
+        for est in estimations {
+            let mut points = Vec::new();
+            for s in r.results.iter().filter(|s| s.estimation == est) {
+                let (m, c) = if args.raw {
+                    (s.return_mean, s.return_ci95)
+                } else {
+                    match (s.normalized_mean, s.normalized_ci95) {
+                        (Some(m), Some(c)) => (m, c),
+                        _ => bail!(
+                            "results file {f}: {} has no normalized score (use --raw)",
+                            r.env
+                        ),
+                    }
+                };
+                if !(m.is_finite() && s.drop_rate.is_finite()) {
+                    bail!(
+                        "results file {f}: non-finite value at drop rate {}",
+                        s.drop_rate
+                    );
+                }
+                points.push((s.drop_rate, m, if c.is_finite() { c } else { 0.0 }));
+            }
+            points.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let label = if est == "hold" {
+                algo.clone()
+            } else {
+                format!("{algo}-{est}")
+            };
+            series.push(Series { label, points });
+        }
+    }
+    if series.iter().all(|s| s.points.is_empty()) {
+        bail!("no results to plot");
+    }
+    let title = args.title.clone().unwrap_or_else(|| titles.join(", "));
+    Ok((series, title))
+}
+
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    series: &[Series],
+    title: &str,
+    raw: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for s in series {
+        for (_, m, c) in &s.points {
+            lo = lo.min(m - c);
+            hi = hi.max(m + c);
+        }
+    }
+    let pad = ((hi - lo) * 0.08).max(1.0);
+    let (lo, hi) = (lo - pad, hi + pad);
+    let xmax = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .fold(0.0f64, f64::max)
+        .max(0.1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(18)
+        .x_label_area_size(48)
+        .y_label_area_size(64)
+        .build_cartesian_2d(0.0..xmax * 1.02, lo..hi)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    chart
+        .configure_mesh()
+        .x_desc("drop rate μ")
+        .y_desc(if raw { "return" } else { "normalized score" })
+        .label_style(("sans-serif", 16))
+        .axis_desc_style(("sans-serif", 18))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    for (i, s) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let upper: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m + c)).collect();
+        let mut band: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m - c)).collect();
+        band.extend(upper.iter().rev());
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                color.mix(0.18).filled(),
+            )))
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        chart
+            .draw_series(LineSeries::new(
+                s.points.iter().map(|(x, m, _)| (*x, *m)),
+                color.stroke_width(3),
+            ))
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .label(s.label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(3))
+            });
+        chart
+            .draw_series(
+                s.points
+                    .iter()
+                    .map(|(x, m, _)| Circle::new((*x, *m), 4, color.filled())),
+            )
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .position(SeriesLabelPosition::LowerLeft)
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(())
+}
+
+pub fn run(args: &PlotArgs) -> Result<()> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
+        .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType file"))?;
+    let (series, title) = load(args)?;
+    for out in &args.out {
+        let o = out.display().to_string();
+        let ext = out
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
+        let dir = out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
+        // draw into a temp file beside the target, then rename
+        let tmp = tempfile::Builder::new()
+            .suffix(&format!(".{}", ext.clone().unwrap_or_default()))
+            .tempfile_in(dir)
+            .with_context(|| format!("--out {o}"))?;
+        let size = (960, 640);
+        match ext.as_deref() {
+            Some("png") => draw(
+                BitMapBackend::new(tmp.path(), size).into_drawing_area(),
+                &series,
+                &title,
+                args.raw,
+            ),
+            Some("svg") => draw(
+                SVGBackend::new(tmp.path(), size).into_drawing_area(),
+                &series,
+                &title,
+                args.raw,
+            ),
+            _ => bail!("--out {o}: the extension must be .png or .svg"),
+        }
+        .with_context(|| format!("--out {o}"))?;
+        tmp.persist(out).with_context(|| format!("--out {o}"))?;
+        println!("wrote {o}");
+    }
+    Ok(())
+}
