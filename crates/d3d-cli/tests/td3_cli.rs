@@ -134,3 +134,36 @@ fn train_resume_and_eval() {
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nope"));
 }
+
+#[test]
+fn resume_without_replay_buffer_refills_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run = dir.path().join("run");
+    let run_s = run.to_str().expect("path");
+    let base = [
+        "train-online",
+        "td3",
+        "--env",
+        "Hopper-v4",
+        "--seed",
+        "1",
+        "--start-steps",
+        "300",
+        "--eval-interval",
+        "300",
+        "--eval-episodes",
+        "1",
+        "--checkpoint-interval",
+        "300",
+        "--out",
+        run_s,
+    ];
+    ok(&d3d(&[&base[..], &["--steps", "600"]].concat()));
+    std::fs::remove_file(run.join("state/replay.safetensors")).expect("rm replay");
+    ok(&d3d(&[&base[..], &["--steps", "900", "--resume"]].concat()));
+    let ck = lines(&run.join("checkpoints.jsonl"));
+    assert_eq!(
+        ck.last().map(|c| c["step"].clone()),
+        Some(serde_json::json!(900))
+    );
+}

@@ -7,7 +7,9 @@
 //! return), `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
 //! networks, the replay buffer and the RNG) so a killed run resumes from its last checkpoint.
 //! What does not carry over on resume: Adam's moment estimates (tch does not expose them) and
-//! the episode in progress (the env restarts with a fresh reset).
+//! the episode in progress (the env restarts with a fresh reset). A run whose
+//! `state/replay.safetensors` is missing (the buffer is large; nets and state are small enough to
+//! keep) resumes with an empty buffer, refilled by the current policy for 10k steps first.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -63,6 +65,10 @@ pub struct CheckpointRecord {
     pub eval_return_ci95: f64,
     pub eval_normalized: Option<f64>,
 }
+
+/// Transitions collected with the current policy before updates resume, when a run resumes
+/// without its replay buffer.
+const REFILL_STEPS: usize = 10_000;
 
 /// Resume state (`state/state.json`).
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -204,6 +210,8 @@ pub fn train_td3<E: Env>(
     let mut rng = rng(cfg.seed);
     let mut step = 0usize;
     let mut episodes = 0usize;
+    // updates wait until the buffer holds this many transitions (after a resume without it)
+    let mut refill = 0usize;
     let state_json = state_dir.join("state.json");
     if resume && state_json.is_file() {
         let saved: OnlineConfig = toml::from_str(
@@ -221,11 +229,14 @@ pub fn train_td3<E: Env>(
         )
         .map_err(|e| run_err(&state_json, format!("bad resume state ({e})")))?;
         td3.load(&state_dir.join("nets.safetensors"))?;
-        buffer = ReplayBuffer::load(
-            &state_dir.join("replay.safetensors"),
-            spec.obs_dim,
-            spec.act_dim,
-        )?;
+        let replay = state_dir.join("replay.safetensors");
+        if replay.is_file() {
+            buffer = ReplayBuffer::load(&replay, spec.obs_dim, spec.act_dim)?;
+        } else {
+            // The buffer is too large to travel (e.g. only nets + state were kept): refill it
+            // with the current policy before updating again.
+            refill = REFILL_STEPS;
+        }
         td3.updates = st.updates;
         rng = st.rng;
         step = st.step;
@@ -302,7 +313,7 @@ pub fn train_td3<E: Env>(
         } else {
             obs = st.obs;
         }
-        if step >= cfg.td3.start_steps {
+        if step >= cfg.td3.start_steps && buffer.len() >= refill {
             if let Some(batch) = buffer.sample(cfg.td3.batch_size, &mut rng) {
                 let l = td3.update(&batch)?;
                 losses = Td3Losses {
