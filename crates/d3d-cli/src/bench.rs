@@ -20,6 +20,91 @@ use rayon::prelude::*;
 pub enum BenchCommand {
     /// Env steps/s of a task on each thread count.
     Env(EnvBenchArgs),
+    /// Milliseconds per TD3 update (batch 256, 256-256 nets) on each libtorch thread count;
+    /// `bench/torch_td3_step.py` times PyTorch on the same network.
+    Td3(Td3BenchArgs),
+}
+
+#[derive(Args)]
+pub struct Td3BenchArgs {
+    /// Gymnasium ID whose dims the networks take.
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    /// Comma-separated libtorch thread counts.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    threads: Vec<usize>,
+    /// Timed updates per thread count (after 30 warm-up updates).
+    #[arg(long, default_value_t = 300)]
+    iters: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn td3_bench(args: &Td3BenchArgs) -> Result<()> {
+    use d3d_nn::replay::ReplayBuffer;
+    use d3d_nn::td3::{Td3, Td3Config};
+    anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
+    let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
+        .context("--env")?
+        .spec()
+        .clone();
+    let cfg = Td3Config::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut buf = ReplayBuffer::new(spec.obs_dim, spec.act_dim, 10_000);
+    for _ in 0..10_000 {
+        let o: Vec<f64> = (0..spec.obs_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let a: Vec<f32> = (0..spec.act_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        buf.push(&o, &a, rng.random_range(-1.0..1.0), &o, false);
+    }
+    let mut rows = Vec::new();
+    for &threads in &args.threads {
+        anyhow::ensure!(threads > 0, "--threads: must be at least 1");
+        d3d_nn::set_threads(threads);
+        let mut td3 = Td3::new(
+            cfg.clone(),
+            spec.obs_dim,
+            &spec.action_low,
+            &spec.action_high,
+            0,
+            tch::Device::Cpu,
+        )?;
+        let batch = buf
+            .sample(cfg.batch_size, &mut rng)
+            .context("empty buffer")?;
+        for _ in 0..30 {
+            td3.update(&batch)?;
+        }
+        let start = Instant::now();
+        for _ in 0..args.iters {
+            td3.update(&batch)?;
+        }
+        let ms = start.elapsed().as_secs_f64() * 1e3 / args.iters as f64;
+        rows.push(serde_json::json!({ "threads": threads, "update_ms": ms }));
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({ "env": args.env, "batch": cfg.batch_size, "results": rows })
+        );
+    } else {
+        println!(
+            "TD3 update, {} dims, batch {}, hidden {:?}",
+            args.env, cfg.batch_size, cfg.hidden
+        );
+        for r in &rows {
+            println!(
+                "  threads {}  {:.3} ms/update",
+                r["threads"],
+                r["update_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, serde::Serialize)]
@@ -61,6 +146,7 @@ pub struct EnvBenchArgs {
 pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env_bench(a),
+        BenchCommand::Td3(a) => td3_bench(a),
     }
 }
 
