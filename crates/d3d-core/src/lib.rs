@@ -11,6 +11,7 @@ pub mod drop;
 pub mod env;
 pub mod eval;
 pub mod scores;
+pub mod sequence;
 
 pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
 pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};
