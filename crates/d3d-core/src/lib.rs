@@ -10,6 +10,7 @@ pub mod dataset;
 pub mod drop;
 pub mod env;
 pub mod eval;
+pub mod planning;
 pub mod scores;
 pub mod sequence;
 

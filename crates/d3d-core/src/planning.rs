@@ -1,0 +1,376 @@
+//! D3D's evaluation, Algorithm 1 of the paper (section III-C), over any [`Planner`] (the
+//! diffusion model in d3d-nn, or a fake one in tests), batched over envs:
+//!
+//! - keep a queue h of the last C states (real or estimated); plan x₀ = PREDICT(s, h), a plan of
+//!   H states whose first |h| are h (inpainting), and act a_t = f(s_t, s_{t+1}) with s_t, s_{t+1}
+//!   the plan's entries at the current position |h| − 1 and the next (lines 3–6, 12);
+//! - when the next observation is dropped, put an estimate in its place (line 9):
+//!   - `iterative`: s_{t+1} of the plan made at the previous step, real or estimated;
+//!   - `direct`: s_{τ+d} of the plan made at the last real state s_τ; past that plan's end
+//!     (d > H − 1 − position), a new plan is generated from the old plan's last state (with the
+//!     old plan's last C states as its history) and the estimate read from it, as often as needed;
+//!   - `hold`: the last received observation (the naive reference of every baseline);
+//! - insert the (real or estimated) state into h and plan again (lines 11–12).
+
+use std::collections::VecDeque;
+
+use crate::env::EnvError;
+use crate::eval::Agent;
+
+/// How a dropped state is replaced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Estimation {
+    Iterative,
+    Direct,
+    Hold,
+}
+
+impl Estimation {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Iterative => "iterative",
+            Self::Direct => "direct",
+            Self::Hold => "hold",
+        }
+    }
+}
+
+/// What Algorithm 1 needs from the model, batched.
+pub trait Planner {
+    /// Plan length H.
+    fn horizon(&self) -> usize;
+    /// History length C (≥ 1; C < H).
+    fn history(&self) -> usize;
+    /// PREDICT for each entry: `hist[i]` holds 1..=C states ending with the current one; the
+    /// returned plan has H states whose first `hist[i].len()` are `hist[i]`.
+    fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError>;
+    /// a_t = f(s_t, s_{t+1}) for each pair.
+    fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError>;
+}
+
+/// The direct mode's chain of plans anchored at the last real state.
+#[derive(Debug, Clone)]
+struct Anchor {
+    /// The plan in use for estimates and the position in it of the step it covers next - 1.
+    plan: Vec<Vec<f64>>,
+    /// Position in `plan` of the most recent estimated (or the real anchor) state.
+    pos: usize,
+}
+
+/// Per-env state of the D3D agent.
+#[derive(Debug, Clone, Default)]
+struct EnvMemory {
+    hist: VecDeque<Vec<f64>>,
+    /// The plan made at the last step, from its current state.
+    plan: Vec<Vec<f64>>,
+    anchor: Option<Anchor>,
+    last_real: Vec<f64>,
+    /// Just reset: the first `act` sees the reset observation, already planned from.
+    fresh: bool,
+}
+
+impl EnvMemory {
+    fn hist_vec(&self) -> Vec<Vec<f64>> {
+        self.hist.iter().cloned().collect()
+    }
+    fn push(&mut self, s: Vec<f64>, c: usize) {
+        self.hist.push_back(s);
+        while self.hist.len() > c {
+            self.hist.pop_front();
+        }
+    }
+}
+
+/// Algorithm 1 as a batched [`Agent`].
+pub struct D3dAgent<P: Planner> {
+    pub planner: P,
+    pub estimation: Estimation,
+    mem: Vec<EnvMemory>,
+    subs: Vec<Option<Vec<f64>>>,
+}
+
+impl<P: Planner> D3dAgent<P> {
+    pub fn new(planner: P, estimation: Estimation) -> Result<Self, EnvError> {
+        let (h, c) = (planner.horizon(), planner.history());
+        if c == 0 || c >= h {
+            return Err(EnvError::Invalid(format!(
+                "the history C = {c} must be at least 1 and shorter than the horizon H = {h}"
+            )));
+        }
+        Ok(Self {
+            planner,
+            estimation,
+            mem: Vec::new(),
+            subs: Vec::new(),
+        })
+    }
+
+    /// Plans for the envs in `idx` from their histories and stores the plans.
+    fn replan(&mut self, idx: &[usize]) -> Result<(), EnvError> {
+        if idx.is_empty() {
+            return Ok(());
+        }
+        let hists: Vec<Vec<Vec<f64>>> = idx.iter().map(|i| self.mem[*i].hist_vec()).collect();
+        let plans = self.checked_plan(&hists)?;
+        for (i, p) in idx.iter().zip(plans) {
+            self.mem[*i].plan = p;
+        }
+        Ok(())
+    }
+
+    fn checked_plan(&mut self, hists: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+        let plans = self.planner.plan(hists)?;
+        let h = self.planner.horizon();
+        if plans.len() != hists.len() || plans.iter().any(|p| p.len() != h) {
+            return Err(EnvError::Invalid(
+                "the planner returned plans of the wrong shape".into(),
+            ));
+        }
+        Ok(plans)
+    }
+
+    /// Direct estimation of the next state for env `i`, regenerating past the plan's end.
+    fn direct_estimate(&mut self, i: usize) -> Result<Vec<f64>, EnvError> {
+        let (h, c) = (self.planner.horizon(), self.planner.history());
+        let Some(mut a) = self.mem[i].anchor.take() else {
+            return Err(EnvError::Invalid(
+                "direct estimation without a real state".into(),
+            ));
+        };
+        if a.pos + 1 > h - 1 {
+            // past the end: a new plan from the old plan's last state, with its last C states
+            let start = h.saturating_sub(c);
+            let hist: Vec<Vec<f64>> = a.plan[start..].to_vec();
+            let len = hist.len();
+            let mut plans = self.checked_plan(&[hist])?;
+            a = Anchor {
+                plan: plans.remove(0),
+                pos: len - 1,
+            };
+        }
+        a.pos += 1;
+        let s = a.plan[a.pos].clone();
+        self.mem[i].anchor = Some(a);
+        Ok(s)
+    }
+}
+
+impl<P: Planner> Agent for D3dAgent<P> {
+    fn reset(&mut self, _seeds: &[u64], first_obs: &[Vec<f64>]) -> Result<(), EnvError> {
+        let c = self.planner.history();
+        self.mem = first_obs
+            .iter()
+            .map(|o| {
+                let mut m = EnvMemory {
+                    last_real: o.clone(),
+                    fresh: true,
+                    ..Default::default()
+                };
+                m.push(o.clone(), c);
+                m
+            })
+            .collect();
+        self.subs = vec![None; first_obs.len()];
+        let all: Vec<usize> = (0..first_obs.len()).collect();
+        self.replan(&all)?;
+        for m in &mut self.mem {
+            let pos = m.hist.len() - 1;
+            m.anchor = Some(Anchor {
+                plan: m.plan.clone(),
+                pos,
+            });
+        }
+        Ok(())
+    }
+
+    fn act(
+        &mut self,
+        obs: &[Option<Vec<f64>>],
+        _reward: &[f64],
+        active: &[bool],
+    ) -> Result<Vec<Vec<f32>>, EnvError> {
+        let n = self.mem.len();
+        if obs.len() != n {
+            return Err(EnvError::Dimension {
+                what: "D3D observations".into(),
+                expected: n,
+                got: obs.len(),
+            });
+        }
+        let c = self.planner.history();
+        self.subs = vec![None; n];
+        let mut to_plan = Vec::new();
+        let mut real = Vec::new();
+        for i in 0..n {
+            if !active.get(i).copied().unwrap_or(false) {
+                continue;
+            }
+            if std::mem::take(&mut self.mem[i].fresh) {
+                continue;
+            }
+            let s = match &obs[i] {
+                Some(o) => {
+                    self.mem[i].last_real = o.clone();
+                    real.push(i);
+                    o.clone()
+                }
+                None => {
+                    let est = match self.estimation {
+                        Estimation::Iterative => {
+                            let m = &self.mem[i];
+                            let pos = m.hist.len() - 1;
+                            m.plan[pos + 1].clone()
+                        }
+                        Estimation::Direct => self.direct_estimate(i)?,
+                        Estimation::Hold => self.mem[i].last_real.clone(),
+                    };
+                    self.subs[i] = Some(est.clone());
+                    est
+                }
+            };
+            self.mem[i].push(s, c);
+            to_plan.push(i);
+        }
+        self.replan(&to_plan)?;
+        for i in real {
+            let m = &mut self.mem[i];
+            m.anchor = Some(Anchor {
+                plan: m.plan.clone(),
+                pos: m.hist.len() - 1,
+            });
+        }
+        let pairs: Vec<(Vec<f64>, Vec<f64>)> = self
+            .mem
+            .iter()
+            .map(|m| {
+                let pos = m.hist.len().saturating_sub(1);
+                let cur = m.plan.get(pos).cloned().unwrap_or_default();
+                let next = m.plan.get(pos + 1).cloned().unwrap_or_else(|| cur.clone());
+                (cur, next)
+            })
+            .collect();
+        self.planner.inverse(&pairs)
+    }
+
+    fn substitutes(&self) -> Option<&[Option<Vec<f64>>]> {
+        Some(&self.subs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plan k returns hist followed by states [k, position]: every estimate names the plan and
+    /// the position it was read from.
+    struct Tagged {
+        h: usize,
+        c: usize,
+        calls: usize,
+        hists: Vec<Vec<Vec<f64>>>,
+    }
+
+    impl Planner for Tagged {
+        fn horizon(&self) -> usize {
+            self.h
+        }
+        fn history(&self) -> usize {
+            self.c
+        }
+        fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+            Ok(hist
+                .iter()
+                .map(|hs| {
+                    let k = self.calls as f64;
+                    self.calls += 1;
+                    self.hists.push(hs.clone());
+                    (0..self.h)
+                        .map(|j| hs.get(j).cloned().unwrap_or_else(|| vec![k, j as f64]))
+                        .collect()
+                })
+                .collect())
+        }
+        fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError> {
+            Ok(pairs
+                .iter()
+                .map(|(a, b)| vec![(b[1] - a[1]) as f32])
+                .collect())
+        }
+    }
+
+    fn real(t: usize) -> Vec<f64> {
+        vec![-1.0, t as f64]
+    }
+
+    /// Runs one env through `dropped` (step t + 1 dropped where dropped[t]); returns the
+    /// substitute of each step (None where observed).
+    fn drive(est: Estimation, dropped: &[bool]) -> (Vec<Option<Vec<f64>>>, Tagged) {
+        let p = Tagged {
+            h: 5,
+            c: 2,
+            calls: 0,
+            hists: vec![],
+        };
+        let mut agent = D3dAgent::new(p, est).expect("agent");
+        agent.reset(&[0], &[real(0)]).expect("reset");
+        agent.act(&[Some(real(0))], &[0.0], &[true]).expect("act");
+        let mut subs = Vec::new();
+        for (t, d) in dropped.iter().enumerate() {
+            let o = (!d).then(|| real(t + 1));
+            agent.act(&[o], &[0.0], &[true]).expect("act");
+            subs.push(agent.substitutes().and_then(|s| s[0].clone()));
+        }
+        (subs, agent.planner)
+    }
+
+    #[test]
+    fn iterative_takes_the_next_state_of_the_previous_plan() {
+        let (subs, p) = drive(Estimation::Iterative, &[true, true, true, false, true]);
+        // plan 0 at reset; plans 1, 2, 3 after each dropped step; plan 4 after the real s4
+        assert_eq!(subs[0], Some(vec![0.0, 1.0]));
+        assert_eq!(subs[1], Some(vec![1.0, 2.0]));
+        assert_eq!(subs[2], Some(vec![2.0, 2.0]));
+        assert_eq!(subs[3], None);
+        assert_eq!(subs[4], Some(vec![4.0, 2.0]));
+        // the plans are conditioned on the last C states, estimated ones included
+        assert_eq!(p.hists[2], vec![vec![0.0, 1.0], vec![1.0, 2.0]]);
+        assert_eq!(p.hists[4], vec![vec![2.0, 2.0], real(4)]);
+    }
+
+    #[test]
+    fn direct_reads_the_plan_of_the_last_real_state_and_regenerates_past_its_end() {
+        let drops = [true, true, true, true, true, true, false, true];
+        let (subs, p) = drive(Estimation::Direct, &drops);
+        // H = 5, C = 2: plan 0 (from the real s0, position 0) covers s1..s4
+        assert_eq!(subs[0], Some(vec![0.0, 1.0]));
+        assert_eq!(subs[1], Some(vec![0.0, 2.0]));
+        assert_eq!(subs[2], Some(vec![0.0, 3.0]));
+        assert_eq!(subs[3], Some(vec![0.0, 4.0]));
+        // s5 is past plan 0: plan 5 is generated from plan 0's last C states, s5 is its [2]
+        assert_eq!(p.hists[5], vec![vec![0.0, 3.0], vec![0.0, 4.0]]);
+        assert_eq!(subs[4], Some(vec![5.0, 2.0]));
+        assert_eq!(subs[5], Some(vec![5.0, 3.0]));
+        assert_eq!(subs[6], None);
+        // the real s7 gives plan 8 (plans 6, 7 were the per-step replans), position 1
+        assert_eq!(p.hists[8], vec![vec![5.0, 3.0], real(7)]);
+        assert_eq!(subs[7], Some(vec![8.0, 2.0]));
+    }
+
+    #[test]
+    fn hold_repeats_the_last_real_state() {
+        let (subs, _) = drive(Estimation::Hold, &[false, true, true]);
+        assert_eq!(subs, vec![None, Some(real(1)), Some(real(1))]);
+    }
+
+    #[test]
+    fn history_must_be_shorter_than_the_horizon() {
+        let p = Tagged {
+            h: 4,
+            c: 4,
+            calls: 0,
+            hists: vec![],
+        };
+        assert!(D3dAgent::new(p, Estimation::Direct).is_err());
+    }
+}
