@@ -202,14 +202,14 @@ impl<P: Planner> Agent for D3dAgent<P> {
         self.subs = vec![None; n];
         let mut to_plan = Vec::new();
         let mut real = Vec::new();
-        for i in 0..n {
+        for (i, o) in obs.iter().enumerate() {
             if !active.get(i).copied().unwrap_or(false) {
                 continue;
             }
             if std::mem::take(&mut self.mem[i].fresh) {
                 continue;
             }
-            let s = match &obs[i] {
+            let s = match o {
                 Some(o) => {
                     self.mem[i].last_real = o.clone();
                     real.push(i);

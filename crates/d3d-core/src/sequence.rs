@@ -43,7 +43,7 @@ const CDF_POINTS: usize = 1000;
 impl Normalizer {
     /// Fits on `rows` (each of length `dim`).
     pub fn fit(kind: NormalizerKind, data: &[f32], dim: usize) -> Self {
-        let n = if dim == 0 { 0 } else { data.len() / dim };
+        let n = data.len().checked_div(dim).unwrap_or(0);
         let column =
             |j: usize| -> Vec<f64> { (0..n).map(|i| f64::from(data[i * dim + j])).collect() };
         match kind {
