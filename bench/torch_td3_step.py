@@ -2,7 +2,7 @@
 batch 256, Adam 3e-4, target smoothing, actor + Polyak update every 2nd step), the reference for
 `d3d bench td3`. Random data with the task's dims; CPU; thread counts as given.
 
-Usage: .deps/torch/venv/bin/python bench/torch_td3_step.py [--obs 11] [--act 3] [--iters 300]
+Usage: .deps/pyref/bin/python bench/torch_td3_step.py [--obs 11] [--act 3] [--iters 300]
 """
 import argparse
 import copy

@@ -10,8 +10,11 @@
 #   .deps/fonts/DejaVuSans.ttf                the figures' font, from the matplotlib wheel
 #   libhdf5-dev                              Debian package, for hdf5-metno
 #
-# Usage: scripts/deps.sh [build|test]   (test also makes .deps/pyref, the Python reference
-#                                       Gymnasium + minari used only by tests)
+# Usage: scripts/deps.sh [build|test]   (test also makes .deps/pyref, the test/bench-only Python
+#                                       reference: Gymnasium, minari, h5py and the full
+#                                       torch==2.13.0 (with its CUDA wheels, ~4 GB) so PyTorch can
+#                                       run the reference networks; the light .deps/torch venv
+#                                       only supplies libtorch and cannot `import torch`)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -110,11 +113,11 @@ fi
 if [ "$what" = test ]; then
     RV=$DEPS/pyref
     if [ ! -e "$RV/.done" ]; then
-        log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py) into $RV"
+        log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py, full torch) into $RV"
         rm -rf "$RV"
         "$PY" -m venv "$RV"
         "$RV/bin/pip" install -q gymnasium==1.4.0 gymnasium-robotics==1.4.2 mujoco==3.17.0 \
-            h5py minari numpy >&2
+            h5py minari numpy torch==2.13.0 >&2
         touch "$RV/.done"
     fi
 fi

@@ -6,13 +6,20 @@
 //! - [`replay`] — the transition replay buffer of online agents, saved for resume.
 //! - [`td3`] — TD3 (Fujimoto et al. 2018), the paper's TD3 baseline and d3d's data collector.
 //! - [`policy`] — a frozen deterministic actor as a batched [`d3d_core::Agent`].
+//! - [`unet`] — Decision Diffuser's temporal U-Net ε_θ(x_k, R, k), D3D's noise model.
+//! - [`diffusion`] — the cosine schedule, ε-loss and the one sampler loop (CFG, low temperature,
+//!   inpainting, DDPM/DDIM, warm starts) of D3D §III-B and Algorithm 1.
+//! - [`inverse`] — the inverse dynamics a_t = f_φ(s_t, s_{t+1}) of D3D eq. (7).
 
 pub mod checkpoint;
+pub mod diffusion;
+pub mod inverse;
 pub mod mlp;
 pub mod online;
 pub mod policy;
 pub mod replay;
 pub mod td3;
+pub mod unet;
 
 /// Errors of the network code, each naming what failed.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,591 @@
+//! Gaussian diffusion over state sequences x_k(τ) = (s_t, ..., s_{t+H−1})_k (D3D §III-B, eqs.
+//! (3)–(6), (8), Algorithm 1 lines 16–25), as Decision Diffuser implements it
+//! (`GaussianInvDynDiffusion` in anuragajay/decision-diffuser `code/diffuser/models/diffusion.py`):
+//! the cosine β schedule (Nichol & Dhariwal 2021) and the DDPM buffers (Ho et al. 2020), q(x_k|x_0),
+//! the posterior q(x_{k−1}|x_k, x_0), the ε-prediction L2 loss with the conditioned (history)
+//! states weighted 0, and one sampler loop with
+//! - classifier-free guidance ε̂ = ε_∅ + ω(ε_R − ε_∅) (eq. (6)), both passes in one batched call;
+//! - low temperature: the paper's x_K ~ N(0, αI), x_{k−1} ~ N(μ, αΣ) (Algorithm 1 lines 17, 22),
+//!   or DD code's noise × s at the start and at every step;
+//! - inpainting of the given states at every step and at the end (line 19, DD `apply_conditioning`);
+//! - DDPM ancestral steps or DDIM (Song et al. 2021) on a strided subsequence;
+//! - warm starts from the previous plan noised to step k₀ (DD App. E).
+//!
+//! Time indices are 0-based like DD's code: index k ∈ [0, K) is the paper's step k + 1.
+
+use tch::{Device, Kind, Tensor};
+
+use crate::NnError;
+
+/// The noise model as the sampler and the loss call it: (x: [n, H, obs], t: [n] int64) -> ε̂:
+/// [n, H, obs]. Under [`Guidance::Cfg`] the sampler passes n = 2B rows, the conditional pass
+/// first (rows 0..B) and the unconditional second (rows B..2B) — one U-Net call per step
+/// ([`crate::unet::TemporalUnet::guided_eps`] builds it).
+pub type EpsFn<'a> = dyn Fn(&Tensor, &Tensor) -> Tensor + 'a;
+
+/// The per-step tables of a schedule, one entry per diffusion index k ∈ [0, K).
+#[derive(Debug)]
+pub struct Tables<T> {
+    pub betas: T,
+    pub alphas_cumprod: T,
+    pub alphas_cumprod_prev: T,
+    pub sqrt_alphas_cumprod: T,
+    pub sqrt_one_minus_alphas_cumprod: T,
+    pub log_one_minus_alphas_cumprod: T,
+    pub sqrt_recip_alphas_cumprod: T,
+    pub sqrt_recipm1_alphas_cumprod: T,
+    /// β_k (1 − ᾱ_{k−1}) / (1 − ᾱ_k).
+    pub posterior_variance: T,
+    /// log(max(posterior_variance, 1e−20)) (ln 1e−20 at k = 0, where Σ = 0).
+    pub posterior_log_variance_clipped: T,
+    /// β_k √ᾱ_{k−1} / (1 − ᾱ_k).
+    pub posterior_mean_coef1: T,
+    /// (1 − ᾱ_{k−1}) √α_k / (1 − ᾱ_k).
+    pub posterior_mean_coef2: T,
+}
+
+impl<T> Tables<T> {
+    fn map<U>(&self, f: impl Fn(&T) -> U) -> Tables<U> {
+        Tables {
+            betas: f(&self.betas),
+            alphas_cumprod: f(&self.alphas_cumprod),
+            alphas_cumprod_prev: f(&self.alphas_cumprod_prev),
+            sqrt_alphas_cumprod: f(&self.sqrt_alphas_cumprod),
+            sqrt_one_minus_alphas_cumprod: f(&self.sqrt_one_minus_alphas_cumprod),
+            log_one_minus_alphas_cumprod: f(&self.log_one_minus_alphas_cumprod),
+            sqrt_recip_alphas_cumprod: f(&self.sqrt_recip_alphas_cumprod),
+            sqrt_recipm1_alphas_cumprod: f(&self.sqrt_recipm1_alphas_cumprod),
+            posterior_variance: f(&self.posterior_variance),
+            posterior_log_variance_clipped: f(&self.posterior_log_variance_clipped),
+            posterior_mean_coef1: f(&self.posterior_mean_coef1),
+            posterior_mean_coef2: f(&self.posterior_mean_coef2),
+        }
+    }
+}
+
+/// A noise schedule: the tables in f64 on the host and as f32 tensors on one device.
+#[derive(Debug)]
+pub struct BetaSchedule {
+    /// Exact values (f64).
+    pub host: Tables<Vec<f64>>,
+    /// The same as `[K]` f32 tensors on [`BetaSchedule::device`].
+    pub tensors: Tables<Tensor>,
+    device: Device,
+}
+
+/// The posterior q(x_{k−1} | x_k, x_0) = N(mean, variance), all [batch, H, obs]-broadcastable.
+#[derive(Debug)]
+pub struct Posterior {
+    pub mean: Tensor,
+    pub variance: Tensor,
+    pub log_variance: Tensor,
+}
+
+impl BetaSchedule {
+    /// DD's `cosine_beta_schedule(K, s = 0.008)`: ᾱ(k) = cos²(((k/K) + s)/(1 + s) · π/2) / ᾱ(0),
+    /// β_k = 1 − ᾱ(k+1)/ᾱ(k) clipped to [0, 0.999]; ᾱ_k = Π_{j≤k} (1 − β_j). On the CPU.
+    pub fn cosine(k: usize) -> Result<Self, NnError> {
+        if k < 1 {
+            return Err(NnError::Invalid("diffusion: K must be at least 1".into()));
+        }
+        let s = 0.008;
+        let f = |i: usize| {
+            let x = (i as f64 / k as f64 + s) / (1.0 + s) * std::f64::consts::FRAC_PI_2;
+            x.cos().powi(2)
+        };
+        let betas: Vec<f64> = (0..k)
+            .map(|i| (1.0 - f(i + 1) / f(i)).clamp(0.0, 0.999))
+            .collect();
+        Ok(Self::from_betas(&betas))
+    }
+
+    /// The DDPM tables of an arbitrary β sequence (each in [0, 1)).
+    pub fn from_betas(betas: &[f64]) -> Self {
+        let mut ac = Vec::with_capacity(betas.len());
+        let mut prod = 1.0;
+        for b in betas {
+            prod *= 1.0 - b;
+            ac.push(prod);
+        }
+        let acp: Vec<f64> = std::iter::once(1.0)
+            .chain(ac.iter().copied().take(betas.len().saturating_sub(1)))
+            .collect();
+        let each = |f: &dyn Fn(usize) -> f64| (0..betas.len()).map(f).collect::<Vec<f64>>();
+        let post_var = each(&|i| betas[i] * (1.0 - acp[i]) / (1.0 - ac[i]));
+        let host = Tables {
+            sqrt_alphas_cumprod: each(&|i| ac[i].sqrt()),
+            sqrt_one_minus_alphas_cumprod: each(&|i| (1.0 - ac[i]).sqrt()),
+            log_one_minus_alphas_cumprod: each(&|i| (1.0 - ac[i]).ln()),
+            sqrt_recip_alphas_cumprod: each(&|i| (1.0 / ac[i]).sqrt()),
+            sqrt_recipm1_alphas_cumprod: each(&|i| (1.0 / ac[i] - 1.0).sqrt()),
+            posterior_log_variance_clipped: each(&|i| post_var[i].max(1e-20).ln()),
+            posterior_mean_coef1: each(&|i| betas[i] * acp[i].sqrt() / (1.0 - ac[i])),
+            posterior_mean_coef2: each(&|i| {
+                (1.0 - acp[i]) * (1.0 - betas[i]).sqrt() / (1.0 - ac[i])
+            }),
+            posterior_variance: post_var,
+            betas: betas.to_vec(),
+            alphas_cumprod: ac,
+            alphas_cumprod_prev: acp,
+        };
+        let tensors = host.map(|v| Tensor::from_slice(v).to_kind(Kind::Float));
+        Self {
+            host,
+            tensors,
+            device: Device::Cpu,
+        }
+    }
+
+    /// The same schedule with its tensors on `device`.
+    pub fn to_device(&self, device: Device) -> Self {
+        Self {
+            host: self.host.map(|v| v.clone()),
+            tensors: self.tensors.map(|t| t.to_device(device)),
+            device,
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// Number of diffusion steps K.
+    pub fn steps(&self) -> usize {
+        self.host.betas.len()
+    }
+
+    /// Uniform training steps k ~ U{0, ..., K−1}: [batch] int64 on the schedule's device.
+    pub fn sample_t(&self, batch: i64) -> Tensor {
+        Tensor::randint(self.steps() as i64, [batch], (Kind::Int64, self.device))
+    }
+
+    /// q(x_k | x_0) sample √ᾱ_k x_0 + √(1−ᾱ_k) ε. x0, noise: [B, H, obs], t: [B] int64 -> [B, H, obs]
+    pub fn q_sample(&self, x0: &Tensor, t: &Tensor, noise: &Tensor) -> Tensor {
+        extract(&self.tensors.sqrt_alphas_cumprod, t) * x0
+            + extract(&self.tensors.sqrt_one_minus_alphas_cumprod, t) * noise
+    }
+
+    /// x̂_0 = x_k/√ᾱ_k − √(1/ᾱ_k − 1) ε. x_t, eps: [B, H, obs], t: [B] int64 -> [B, H, obs]
+    pub fn predict_start_from_noise(&self, x_t: &Tensor, t: &Tensor, eps: &Tensor) -> Tensor {
+        extract(&self.tensors.sqrt_recip_alphas_cumprod, t) * x_t
+            - extract(&self.tensors.sqrt_recipm1_alphas_cumprod, t) * eps
+    }
+
+    /// q(x_{k−1} | x_k, x_0). x0, x_t: [B, H, obs], t: [B] int64 -> mean [B, H, obs], variance and
+    /// log-variance [B, 1, 1]
+    pub fn q_posterior(&self, x0: &Tensor, x_t: &Tensor, t: &Tensor) -> Posterior {
+        Posterior {
+            mean: extract(&self.tensors.posterior_mean_coef1, t) * x0
+                + extract(&self.tensors.posterior_mean_coef2, t) * x_t,
+            variance: extract(&self.tensors.posterior_variance, t),
+            log_variance: extract(&self.tensors.posterior_log_variance_clipped, t),
+        }
+    }
+
+    /// The ε-prediction loss of eq. (8) (first term) as DD computes it: x_k = q_sample(x_0, k, ε),
+    /// the conditioned states overwritten by `inpaint`, and mean((ε_θ(x_k, k) − ε)² · w) over all
+    /// B·H·obs entries with w = 0 at the conditioned states and 1 elsewhere (DD's loss weights with
+    /// row 0 zeroed, `WeightedStateL2`). The noise is drawn here. The return condition and its
+    /// dropout live in `model` (e.g. `unet.forward(x, t, Some(r), false, true)`).
+    /// x0: [B, H, obs], t: [B] int64 -> scalar
+    pub fn p_losses(
+        &self,
+        model: &EpsFn,
+        x0: &Tensor,
+        t: &Tensor,
+        inpaint: Option<&Inpaint>,
+    ) -> Tensor {
+        let noise = x0.randn_like();
+        let mut x_t = self.q_sample(x0, t, &noise);
+        if let Some(c) = inpaint {
+            x_t = c.apply(&x_t);
+        }
+        let err = (model(&x_t, t) - noise).square();
+        match inpaint {
+            Some(c) => (err * c.loss_weight()).mean(Kind::Float),
+            None => err.mean(Kind::Float),
+        }
+    }
+
+    /// Draws x_0(τ) by denoising (Algorithm 1 `PREDICT`; DD `p_sample_loop`), see the module
+    /// header. Returns [B, H, obs] on the schedule's device, with the inpainted states exact.
+    pub fn sample(
+        &self,
+        model: &EpsFn,
+        cfg: &SamplerConfig,
+        opts: &SampleOpts,
+    ) -> Result<Tensor, NnError> {
+        cfg.validate()?;
+        let k_total = self.steps();
+        let shape = opts.shape;
+        if shape.iter().any(|&d| d < 1) {
+            return Err(NnError::Invalid(format!(
+                "sample: shape {shape:?} must be [batch, horizon, obs], all positive"
+            )));
+        }
+        let b = shape[0];
+        if let Some(c) = opts.inpaint {
+            c.check(&shape)?;
+        }
+        let top = match &opts.warm_start {
+            Some(w) => {
+                if w.k0 >= k_total {
+                    return Err(NnError::Invalid(format!(
+                        "sample: warm start step {} must be below K = {k_total}",
+                        w.k0
+                    )));
+                }
+                if w.plan.size() != shape {
+                    return Err(NnError::Invalid(format!(
+                        "sample: warm start plan of shape {:?}, expected {shape:?}",
+                        w.plan.size()
+                    )));
+                }
+                w.k0
+            }
+            None => k_total - 1,
+        };
+        if let Some(seed) = opts.seed {
+            tch::manual_seed(seed);
+        }
+        let dev = self.device;
+        let s = cfg.temperature.noise_scale();
+        let randn = || Tensor::randn(shape, (Kind::Float, dev));
+        let t_full = |k: usize| Tensor::full([b], k as i64, (Kind::Int64, dev));
+
+        let mut x = match &opts.warm_start {
+            None => randn() * s,
+            Some(w) => self.q_sample(&w.plan.to_device(dev), &t_full(top), &(randn() * s)),
+        };
+        let apply = |x: Tensor| match opts.inpaint {
+            Some(c) => c.apply(&x),
+            None => x,
+        };
+        x = apply(x);
+
+        let seq = cfg.sampler.timesteps(top);
+        for (i, &k) in seq.iter().enumerate() {
+            let t = t_full(k);
+            let eps = self.guided(model, &cfg.guidance, &x, &t)?;
+            let mut x0 = self.predict_start_from_noise(&x, &t, &eps);
+            if cfg.clip_denoised {
+                x0 = x0.clamp(-1.0, 1.0);
+            }
+            x = match cfg.sampler {
+                Sampler::Ddpm => {
+                    let post = self.q_posterior(&x0, &x, &t);
+                    if k > 0 {
+                        post.mean + (post.log_variance * 0.5).exp() * (randn() * s)
+                    } else {
+                        post.mean
+                    }
+                }
+                Sampler::Ddim { eta, .. } => {
+                    let a_t = self.host.alphas_cumprod[k];
+                    let a_prev = seq
+                        .get(i + 1)
+                        .map_or(1.0, |&kp| self.host.alphas_cumprod[kp]);
+                    // ε consistent with the (clipped) x̂_0
+                    let eps = (&x - &x0 * a_t.sqrt()) / (1.0 - a_t).sqrt();
+                    let sigma = eta
+                        * ((1.0 - a_prev) / (1.0 - a_t) * (1.0 - a_t / a_prev))
+                            .max(0.0)
+                            .sqrt();
+                    let dir = (1.0 - a_prev - sigma * sigma).max(0.0).sqrt();
+                    let mean = x0 * a_prev.sqrt() + eps * dir;
+                    if sigma > 0.0 {
+                        mean + randn() * (sigma * s)
+                    } else {
+                        mean
+                    }
+                }
+            };
+            x = apply(x);
+        }
+        Ok(x)
+    }
+
+    /// ε̂ at one step: one model call, on [2B] rows under guidance.
+    fn guided(
+        &self,
+        model: &EpsFn,
+        guidance: &Guidance,
+        x: &Tensor,
+        t: &Tensor,
+    ) -> Result<Tensor, NnError> {
+        let want = x.size();
+        let check = |e: &Tensor, n: i64| {
+            let mut w = want.clone();
+            w[0] = n;
+            if e.size() == w {
+                Ok(())
+            } else {
+                Err(NnError::Invalid(format!(
+                    "sample: the noise model returned shape {:?}, expected {w:?}",
+                    e.size()
+                )))
+            }
+        };
+        match *guidance {
+            Guidance::Plain => {
+                let e = model(x, t);
+                check(&e, want[0])?;
+                Ok(e)
+            }
+            Guidance::Cfg { w } => {
+                let e = model(&Tensor::cat(&[x, x], 0), &Tensor::cat(&[t, t], 0));
+                check(&e, 2 * want[0])?;
+                let halves = e.chunk(2, 0);
+                let (cond, uncond) = (&halves[0], &halves[1]);
+                Ok(uncond + (cond - uncond) * w)
+            }
+        }
+    }
+}
+
+/// table: [K], t: [B] int64 -> [B, 1, 1]
+fn extract(table: &Tensor, t: &Tensor) -> Tensor {
+    table.index_select(0, t).reshape([-1, 1, 1])
+}
+
+/// How ε̂ is formed at each step.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Guidance {
+    /// One pass on [B] rows, used as it is (a model without return conditioning, or a caller
+    /// that bakes its own condition into the closure).
+    Plain,
+    /// Classifier-free guidance ε_∅ + w(ε_R − ε_∅), eq. (6), from one model call on [2B] rows
+    /// (conditional first). Table II: w = 1.2.
+    Cfg { w: f64 },
+}
+
+/// Low-temperature sampling.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Temperature {
+    /// D3D Algorithm 1: x_K ~ N(0, αI), x_{k−1} ~ N(μ, αΣ): noise × √α (Table II: α = 0.5).
+    PaperVariance { alpha: f64 },
+    /// Decision Diffuser's code: the initial noise and each step's noise × `scale` (0.5 there,
+    /// i.e. variance × 0.25).
+    NoiseScale { scale: f64 },
+}
+
+impl Temperature {
+    /// The factor on every standard normal draw.
+    pub fn noise_scale(&self) -> f64 {
+        match *self {
+            Temperature::PaperVariance { alpha } => alpha.max(0.0).sqrt(),
+            Temperature::NoiseScale { scale } => scale,
+        }
+    }
+}
+
+/// The reverse process.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Sampler {
+    /// Ancestral DDPM steps k = top, top−1, ..., 0 (DD `p_sample`), no noise at k = 0.
+    Ddpm,
+    /// DDIM on `steps` indices evenly spaced (rounded) from the top index down to 0, both
+    /// included; σ = η √((1−ᾱ_prev)/(1−ᾱ_k)) √(1−ᾱ_k/ᾱ_prev); the last step returns x̂_0.
+    Ddim {
+        steps: usize,
+        #[serde(default)]
+        eta: f64,
+    },
+}
+
+impl Sampler {
+    /// The diffusion indices visited, descending, starting at `top` and ending at 0.
+    pub fn timesteps(&self, top: usize) -> Vec<usize> {
+        match *self {
+            Sampler::Ddpm => (0..=top).rev().collect(),
+            Sampler::Ddim { steps, .. } => {
+                let n = steps.clamp(1, top + 1);
+                if n == 1 {
+                    return vec![top];
+                }
+                (0..n)
+                    .rev()
+                    .map(|i| ((top * i) as f64 / (n - 1) as f64).round() as usize)
+                    .collect()
+            }
+        }
+    }
+}
+
+/// How to sample (a value for the run's config file; D3D Table II defaults).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct SamplerConfig {
+    /// Classifier-free guidance (Table II: ω = 1.2).
+    pub guidance: Guidance,
+    /// Low-temperature sampling (Table II: α = 0.5 on Σ; DD's code: noise × 0.5).
+    pub temperature: Temperature,
+    /// Clamp x̂_0 to [−1, 1] at every step (DD: true; data normalized to [−1, 1]).
+    pub clip_denoised: bool,
+    /// DDPM (the paper, all K steps) or DDIM.
+    pub sampler: Sampler,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        Self {
+            guidance: Guidance::Cfg { w: 1.2 },
+            temperature: Temperature::PaperVariance { alpha: 0.5 },
+            clip_denoised: true,
+            sampler: Sampler::Ddpm,
+        }
+    }
+}
+
+impl SamplerConfig {
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |m: String| Err(NnError::Invalid(format!("sampler: {m}")));
+        match self.temperature {
+            Temperature::PaperVariance { alpha } if alpha.is_nan() || alpha < 0.0 => {
+                return bad(format!("variance scale α = {alpha} must be ≥ 0"))
+            }
+            Temperature::NoiseScale { scale } if scale.is_nan() || scale < 0.0 => {
+                return bad(format!("noise scale {scale} must be ≥ 0"))
+            }
+            _ => {}
+        }
+        if let Sampler::Ddim { steps, eta } = self.sampler {
+            if steps < 1 || eta.is_nan() || eta < 0.0 {
+                return bad(format!("DDIM steps {steps} must be ≥ 1 and η = {eta} ≥ 0"));
+            }
+        }
+        if let Guidance::Cfg { w } = self.guidance {
+            if !w.is_finite() {
+                return bad(format!("guidance scale {w} must be finite"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Start from the previous plan instead of noise (DD App. E): x = √ᾱ_{k0} plan + √(1−ᾱ_{k0}) s·ε
+/// (s the temperature's noise factor, so k0 = K−1 is a cold start), then steps k0, ..., 0.
+#[derive(Debug)]
+pub struct WarmStart<'a> {
+    /// The previous x_0, usually shifted by one step: [B, H, obs].
+    pub plan: &'a Tensor,
+    /// 0-based index to noise to, < K (DDPM then takes k0 + 1 steps).
+    pub k0: usize,
+}
+
+/// What one sampling call draws. Its tensors (inpaint, warm start plan) live on the schedule's
+/// device, where the sample is drawn.
+#[derive(Debug)]
+pub struct SampleOpts<'a> {
+    /// [batch, horizon, obs].
+    pub shape: [i64; 3],
+    /// States to hold fixed (the history of Algorithm 1 line 19).
+    pub inpaint: Option<&'a Inpaint>,
+    pub warm_start: Option<WarmStart<'a>>,
+    /// Seeds libtorch's global generator (`tch::manual_seed`) before the first draw.
+    pub seed: Option<i64>,
+}
+
+impl<'a> SampleOpts<'a> {
+    pub fn new(shape: [i64; 3]) -> Self {
+        Self {
+            shape,
+            inpaint: None,
+            warm_start: None,
+            seed: None,
+        }
+    }
+}
+
+/// Known states written into x at fixed positions (DD `apply_conditioning`).
+#[derive(Debug)]
+pub struct Inpaint {
+    /// [B, H, obs]; only the masked rows are read.
+    values: Tensor,
+    /// [B, H, 1] bool.
+    mask: Tensor,
+}
+
+impl Inpaint {
+    /// values: [B, H, obs], mask: [B, H] (nonzero = conditioned position).
+    pub fn new(values: Tensor, mask: &Tensor) -> Result<Self, NnError> {
+        let vs = values.size();
+        let ms = mask.size();
+        if vs.len() != 3 || ms.len() != 2 || ms[..] != vs[..2] {
+            return Err(NnError::Invalid(format!(
+                "inpaint: values {vs:?} must be [B, H, obs] and mask {ms:?} [B, H]"
+            )));
+        }
+        let mask = mask.to_device(values.device()).ne(0).unsqueeze(-1);
+        Ok(Self { values, mask })
+    }
+
+    /// The first `lengths[b]` states of sequence b fixed to `history[b, ..lengths[b]]`
+    /// (left-aligned; Algorithm 1 line 19: x_k[:len(h)] ← h).
+    /// history: [B, C, obs] with C ≤ horizon, lengths: [B] int64 in [0, C].
+    pub fn prefix(history: &Tensor, lengths: &Tensor, horizon: i64) -> Result<Self, NnError> {
+        let hs = history.size();
+        let [b, c, obs] = hs[..] else {
+            return Err(NnError::Invalid(format!(
+                "inpaint: history {hs:?} must be [B, C, obs]"
+            )));
+        };
+        if c > horizon || lengths.size() != [b] {
+            return Err(NnError::Invalid(format!(
+                "inpaint: history {hs:?} needs C ≤ horizon {horizon} and lengths of shape [{b}], \
+                 got {:?}",
+                lengths.size()
+            )));
+        }
+        let dev = history.device();
+        let lengths = lengths.to_device(dev).to_kind(Kind::Int64);
+        if b > 0 && (lengths.min().int64_value(&[]) < 0 || lengths.max().int64_value(&[]) > c) {
+            return Err(NnError::Invalid(format!(
+                "inpaint: lengths must lie in [0, {c}]"
+            )));
+        }
+        let pad = Tensor::zeros([b, horizon - c, obs], (history.kind(), dev));
+        let values = Tensor::cat(&[history, &pad], 1);
+        let pos = Tensor::arange(horizon, (Kind::Int64, dev)).unsqueeze(0);
+        let mask = pos.lt_tensor(&lengths.unsqueeze(1));
+        Self::new(values, &mask)
+    }
+
+    /// DD's conditioning {0: s}: the first state fixed. s: [B, obs].
+    pub fn first_state(s: &Tensor, horizon: i64) -> Result<Self, NnError> {
+        let b = s.size()[0];
+        Self::prefix(
+            &s.unsqueeze(1),
+            &Tensor::ones([b], (Kind::Int64, s.device())),
+            horizon,
+        )
+    }
+
+    /// x: [B, H, obs] -> x with the conditioned states replaced.
+    pub fn apply(&self, x: &Tensor) -> Tensor {
+        self.values.to_kind(x.kind()).where_self(&self.mask, x)
+    }
+
+    /// Loss weights: 0 at conditioned states, 1 elsewhere. -> [B, H, 1] float
+    pub fn loss_weight(&self) -> Tensor {
+        self.mask.logical_not().to_kind(Kind::Float)
+    }
+
+    /// [B, H, 1] bool.
+    pub fn mask(&self) -> &Tensor {
+        &self.mask
+    }
+
+    fn check(&self, shape: &[i64; 3]) -> Result<(), NnError> {
+        if self.values.size() != shape {
+            return Err(NnError::Invalid(format!(
+                "inpaint: values of shape {:?}, sampling {shape:?}",
+                self.values.size()
+            )));
+        }
+        Ok(())
+    }
+}
