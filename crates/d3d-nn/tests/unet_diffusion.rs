@@ -27,7 +27,6 @@ const PAPER_HOPPER_PARAMS: i64 = 59_732_491;
 /// hold this lock so a concurrent test cannot reseed the stream under them.
 static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-#[must_use]
 fn setup() -> std::sync::MutexGuard<'static, ()> {
     tch::set_num_threads(1);
     TORCH_RNG
