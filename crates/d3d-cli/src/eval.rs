@@ -3,16 +3,20 @@
 //! per step), with a table and JSON per drop rate: returns, mean ± 95% CI, D4RL normalized
 //! mean ± CI, observed drop fraction, longest dropped run and the substitution error.
 //! Baseline policies (frozen TD3, random) see the last received observation when a frame is
-//! dropped (`hold`).
+//! dropped (`hold`). `--run DIR` evaluates a trained D3D run folder (Algorithm 1) with each
+//! `--estimation` mode (iterative, direct, hold) at each drop rate.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use d3d_core::planning::{D3dAgent, Estimation};
 use d3d_core::{
-    run_episodes, Agent, DropConfig, DropModel, FrameDrop, HoldLast, RandomAgent, SettingResult,
+    run_episodes, Agent, DropConfig, DropModel, EnvSpec, FrameDrop, HoldLast, RandomAgent,
+    SettingResult,
 };
 use d3d_mujoco::{EnvOptions, MujocoTask};
+use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
 use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -52,6 +56,27 @@ pub enum DropModelArg {
     Bernoulli,
     /// Bursty drops: Gilbert–Elliott chain with mean drop rate μ and mean burst length L.
     GilbertElliott,
+}
+
+/// How D3D replaces a dropped frame (paper §III-C).
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
+pub enum EstimationArg {
+    /// s_{t+1} of the plan made at the previous step (real or estimated).
+    Iterative,
+    /// s_{τ+d} of the plan made at the last real state (regenerated past its end).
+    Direct,
+    /// The last received observation.
+    Hold,
+}
+
+impl From<EstimationArg> for Estimation {
+    fn from(e: EstimationArg) -> Self {
+        match e {
+            EstimationArg::Iterative => Estimation::Iterative,
+            EstimationArg::Direct => Estimation::Direct,
+            EstimationArg::Hold => Estimation::Hold,
+        }
+    }
 }
 
 /// Where the shipped policies are: `$D3D_POLICIES`, else `policies/` of the source tree the
@@ -150,10 +175,165 @@ pub struct EvalArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// A D3D run folder (from `d3d train --algo d3d`) to evaluate instead of --policy.
+    #[arg(long, conflicts_with = "policy")]
+    run: Option<PathBuf>,
+    /// D3D with --run: comma-separated estimation modes, each evaluated at every drop rate.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "iterative,direct,hold"
+    )]
+    estimation: Vec<EstimationArg>,
+    /// D3D with --run: the normalized return R(τ) to condition on, in [0, 1.5] (the run's
+    /// config: 0.9).
+    #[arg(long)]
+    target_return: Option<f64>,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+}
+
+/// The episodes' envs of one drop setting.
+fn make_envs(
+    env_id: &str,
+    opts: &EnvOptions,
+    model: &DropModel,
+    seed: u64,
+    n: usize,
+) -> Result<Vec<FrameDrop<Box<dyn MujocoTask>>>> {
+    (0..n)
+        .map(|_| {
+            let env = d3d_mujoco::make(env_id, opts)?;
+            Ok(FrameDrop::new(
+                env,
+                DropConfig {
+                    model: model.clone(),
+                    seed,
+                },
+            )?)
+        })
+        .collect()
+}
+
+fn progress_bar(len: usize) -> Result<ProgressBar> {
+    let bar = ProgressBar::new(len as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
+        )?
+        .progress_chars("=> "),
+    );
+    Ok(bar)
+}
+
+/// The table of results, one row per setting.
+fn print_results(results: &[SettingResult]) {
+    println!(
+        "{:>6} {:>9} {:>20} {:>16} {:>9} {:>8} {:>9}",
+        "μ", "estim.", "true return", "normalized", "dropped", "longest", "subst.MAE"
+    );
+    for s in results {
+        let norm = match (s.normalized_mean, s.normalized_ci95) {
+            (Some(m), Some(c)) => format!("{m:.1} ± {c:.1}"),
+            _ => "-".into(),
+        };
+        println!(
+            "{:>6.2} {:>9} {:>20} {:>16} {:>9.3} {:>8} {:>9}",
+            s.drop_rate,
+            s.estimation,
+            format!("{:.1} ± {:.1}", s.return_mean, s.return_ci95),
+            norm,
+            s.drop_fraction,
+            s.longest_dropped_run,
+            s.substitution_mae.map_or("-".into(), |m| format!("{m:.4}"))
+        );
+    }
+}
+
+/// `d3d eval --run DIR`: D3D's Algorithm 1 per (drop rate, estimation), batched over episodes.
+fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
+    let device = crate::train_online::parse_device(&args.device)?;
+    let model =
+        D3dModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
+    let env_id = args.env.clone().unwrap_or_else(|| model.cfg.env.clone());
+    anyhow::ensure!(
+        env_id == model.cfg.env,
+        "--run {}: the run is for {}, not --env {env_id}",
+        dir.display(),
+        model.cfg.env
+    );
+    let opts = EnvOptions {
+        use_contact_forces: args.use_contact_forces,
+    };
+    let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
+        .context("--env")?
+        .spec()
+        .clone();
+    anyhow::ensure!(
+        model.meta.obs_dim == spec.obs_dim && model.meta.act_dim == spec.act_dim,
+        "--run {}: the model has {}/{} obs/act dims, {} has {}/{}",
+        dir.display(),
+        model.meta.obs_dim,
+        model.meta.act_dim,
+        spec.id,
+        spec.obs_dim,
+        spec.act_dim
+    );
+    let mut planner = DiffusionPlanner::new(model);
+    if let Some(r) = args.target_return {
+        planner = planner.with_target_return(r).context("--target-return")?;
+    }
+    planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
+    let target_return = planner.target_return;
+    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
+    let settings = models.len() * args.estimation.len();
+    let bar = progress_bar(settings * args.episodes * spec.max_episode_steps)?;
+    let mut results = Vec::new();
+    for model in &models {
+        let rate = model.rate();
+        for est in &args.estimation {
+            let est = Estimation::from(*est);
+            bar.set_message(format!("{} D3D {} μ={rate}", spec.id, est.name()));
+            let mut envs = make_envs(&env_id, &opts, model, args.seed, args.episodes)?;
+            let mut agent = D3dAgent::new(planner, est)?;
+            let episodes = run_episodes(&mut envs, &mut agent, &seeds, |running| {
+                bar.inc(running as u64);
+            })?;
+            planner = agent.planner;
+            results.push(SettingResult::new(&spec.id, rate, est.name(), episodes));
+        }
+    }
+    bar.finish_and_clear();
+    println!(
+        "{} — D3D run {}, target return {target_return}, {} episodes per setting, drop model {:?}",
+        spec.id,
+        dir.display(),
+        args.episodes,
+        args.drops.drop_model
+    );
+    print_results(&results);
+    if let Some(path) = &args.json {
+        let body = serde_json::json!({
+            "env": spec.id,
+            "algo": "d3d",
+            "run": dir.display().to_string(),
+            "target_return": target_return,
+            "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
+            "seed": args.seed,
+            "episodes": args.episodes,
+            "results": results,
+        });
+        crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
+            .with_context(|| format!("--json {}", path.display()))?;
+    }
+    Ok(())
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
+    d3d_nn::set_threads(args.threads);
     let device = crate::train_online::parse_device(&args.device)?;
     let models = args
         .drops
@@ -161,6 +341,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         .iter()
         .map(|r| args.drops.model(*r))
         .collect::<Result<Vec<_>>>()?;
+    if let Some(dir) = &args.run {
+        return run_d3d(args, dir, models);
+    }
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
     let policy_path = resolve_policy(&args.policy, &env_guess);
     let policy = policy_path
@@ -196,30 +379,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         None => Box::new(HoldLast::new(RandomAgent::new(&spec))),
     };
     let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
-    let bar = ProgressBar::new((models.len() * args.episodes * spec.max_episode_steps) as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
-        )?
-        .progress_chars("=> "),
-    );
+    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
     let mut results = Vec::new();
     for model in models {
         let rate = model.rate();
         bar.set_message(format!("{} μ={rate}", spec.id));
-        let mut envs: Vec<FrameDrop<Box<dyn MujocoTask>>> = seeds
-            .iter()
-            .map(|_| {
-                let env = d3d_mujoco::make(&env_id, &opts)?;
-                Ok(FrameDrop::new(
-                    env,
-                    DropConfig {
-                        model: model.clone(),
-                        seed: args.seed,
-                    },
-                )?)
-            })
-            .collect::<Result<_>>()?;
+        let mut envs = make_envs(&env_id, &opts, &model, args.seed, args.episodes)?;
         let episodes = run_episodes(&mut envs, agent.as_mut(), &seeds, |running| {
             bar.inc(running as u64);
         })?;
@@ -230,26 +395,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "{} — policy {}, {} episodes per rate, drop model {:?}",
         spec.id, args.policy, args.episodes, args.drops.drop_model
     );
-    println!(
-        "{:>6} {:>8} {:>20} {:>16} {:>9} {:>8} {:>9}",
-        "μ", "estim.", "true return", "normalized", "dropped", "longest", "subst.MAE"
-    );
-    for s in &results {
-        let norm = match (s.normalized_mean, s.normalized_ci95) {
-            (Some(m), Some(c)) => format!("{m:.1} ± {c:.1}"),
-            _ => "-".into(),
-        };
-        println!(
-            "{:>6.2} {:>8} {:>20} {:>16} {:>9.3} {:>8} {:>9}",
-            s.drop_rate,
-            s.estimation,
-            format!("{:.1} ± {:.1}", s.return_mean, s.return_ci95),
-            norm,
-            s.drop_fraction,
-            s.longest_dropped_run,
-            s.substitution_mae.map_or("-".into(), |m| format!("{m:.4}"))
-        );
-    }
+    print_results(&results);
     if let Some(path) = &args.json {
         let body = serde_json::json!({
             "env": spec.id,

@@ -13,6 +13,7 @@ mod eval;
 mod out;
 mod plot;
 mod replay;
+mod train;
 mod train_online;
 
 use std::process::ExitCode;
@@ -51,6 +52,8 @@ enum Command {
     /// Inspect offline datasets (D4RL HDF5 files, Minari dataset folders).
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Train an offline agent on a dataset (D3D: diffusion planner + inverse dynamics).
+    Train(train::TrainArgs),
     /// Train an online agent (TD3: the paper's TD3 baseline and the data-collection policy).
     #[command(subcommand)]
     TrainOnline(train_online::TrainOnlineCommand),
@@ -68,6 +71,7 @@ fn main() -> ExitCode {
         Command::Collect(a) => collect::run(&a),
         Command::Dataset(c) => dataset::run(&c),
         Command::Plot(a) => plot::run(&a),
+        Command::Train(a) => train::run(&a),
         Command::TrainOnline(c) => train_online::run(&c),
         Command::Bench(c) => bench::run(&c),
     };

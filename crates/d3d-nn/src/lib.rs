@@ -1,6 +1,7 @@
 //! d3d-nn: the networks and algorithms of d3d on libtorch (tch 0.26; see
 //! ../shared/design/native-deps.md for why tch).
 //!
+//! - [`init`] — PyTorch's default layer initialisation (the reference codes are PyTorch).
 //! - [`mlp`] — a plain MLP with parameters named by path (`l0`, `l1`, ...).
 //! - [`checkpoint`] — several VarStores in one safetensors file, written atomically.
 //! - [`replay`] — the transition replay buffer of online agents, saved for resume.
@@ -10,9 +11,14 @@
 //! - [`diffusion`] — the cosine schedule, ε-loss and the one sampler loop (CFG, low temperature,
 //!   inpainting, DDPM/DDIM, warm starts) of D3D §III-B and Algorithm 1.
 //! - [`inverse`] — the inverse dynamics a_t = f_φ(s_t, s_{t+1}) of D3D eq. (7).
+//! - [`d3d`] — the D3D model (U-Net + inverse dynamics + EMA, eq. (8)) and its batched planner.
+//! - [`d3d_train`] — offline D3D training into a resumable run folder.
 
 pub mod checkpoint;
+pub mod d3d;
+pub mod d3d_train;
 pub mod diffusion;
+pub mod init;
 pub mod inverse;
 pub mod mlp;
 pub mod online;

@@ -1,5 +1,5 @@
 //! A multi-layer perceptron: Linear → ReLU → ... → Linear, parameters `l0`, `l1`, ... under
-//! the given path, so checkpoints read like the code.
+//! the given path, so checkpoints read like the code; PyTorch's initialisation ([`crate::init`]).
 
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -15,7 +15,7 @@ impl Mlp {
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(i, w)| nn::linear(&p / format!("l{i}"), w[0], w[1], Default::default()))
+            .map(|(i, w)| crate::init::linear(&p / format!("l{i}"), w[0], w[1]))
             .collect();
         Self { layers }
     }

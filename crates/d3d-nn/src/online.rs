@@ -90,7 +90,7 @@ pub enum TrainError {
     Run { path: String, message: String },
 }
 
-fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
+pub(crate) fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
     TrainError::Run {
         path: path.display().to_string(),
         message: message.to_string(),
@@ -98,7 +98,7 @@ fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
 }
 
 /// Writes `text` to `path` through a temp file + rename.
-fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
+pub(crate) fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| run_err(dir, e))?;
     tmp.write_all(text.as_bytes())
@@ -108,7 +108,7 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
 }
 
 /// Appends one JSON line.
-fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+pub(crate) fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -118,7 +118,7 @@ fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<(), TrainError
 }
 
 /// Keeps only the lines of a JSONL file whose `step` is at most `step` (after a resume).
-fn truncate_jsonl(path: &Path, step: usize) -> Result<(), TrainError> {
+pub(crate) fn truncate_jsonl(path: &Path, step: usize) -> Result<(), TrainError> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(());
     };

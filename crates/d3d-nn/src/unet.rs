@@ -136,7 +136,7 @@ struct Conv1dBlock {
 
 impl Conv1dBlock {
     fn new(p: nn::Path, c_in: i64, c_out: i64, kernel: i64) -> Self {
-        let conv = nn::conv1d(
+        let conv = crate::init::conv1d(
             &p / "conv",
             c_in,
             c_out,
@@ -169,11 +169,11 @@ impl ResidualTemporalBlock {
     fn new(p: nn::Path, c_in: i64, c_out: i64, embed_dim: i64, kernel: i64) -> Self {
         let blocks = &p / "blocks";
         let residual_conv = (c_in != c_out)
-            .then(|| nn::conv1d(&p / "residual_conv", c_in, c_out, 1, Default::default()));
+            .then(|| crate::init::conv1d(&p / "residual_conv", c_in, c_out, 1, Default::default()));
         Self {
             block0: Conv1dBlock::new(&blocks / 0, c_in, c_out, kernel),
             block1: Conv1dBlock::new(&blocks / 1, c_out, c_out, kernel),
-            time_fc: nn::linear(&p / "time_mlp" / "fc", embed_dim, c_out, Default::default()),
+            time_fc: crate::init::linear(&p / "time_mlp" / "fc", embed_dim, c_out),
             residual_conv,
         }
     }
@@ -250,14 +250,14 @@ impl TemporalUnet {
         let n = in_out.len();
 
         let tm = p / "time_mlp";
-        let time_fc1 = nn::linear(&tm / "fc1", dim, 4 * dim, Default::default());
-        let time_fc2 = nn::linear(&tm / "fc2", 4 * dim, dim, Default::default());
+        let time_fc1 = crate::init::linear(&tm / "fc1", dim, 4 * dim);
+        let time_fc2 = crate::init::linear(&tm / "fc2", 4 * dim, dim);
         let returns_mlp = cfg.returns_condition.then(|| {
             let rm = p / "returns_mlp";
             [
-                nn::linear(&rm / "fc1", 1, dim, Default::default()),
-                nn::linear(&rm / "fc2", dim, 4 * dim, Default::default()),
-                nn::linear(&rm / "fc3", 4 * dim, dim, Default::default()),
+                crate::init::linear(&rm / "fc1", 1, dim),
+                crate::init::linear(&rm / "fc2", dim, 4 * dim),
+                crate::init::linear(&rm / "fc3", 4 * dim, dim),
             ]
         });
 
@@ -268,7 +268,7 @@ impl TemporalUnet {
             .map(|(i, &(c_in, c_out))| {
                 let lp = &downs_p / i;
                 let resample = if i + 1 < n {
-                    Resample::Down(nn::conv1d(
+                    Resample::Down(crate::init::conv1d(
                         &lp / 2 / "conv",
                         c_out,
                         c_out,
@@ -303,7 +303,7 @@ impl TemporalUnet {
             .enumerate()
             .map(|(i, &(c_in, c_out))| {
                 let lp = &ups_p / i;
-                let resample = Resample::Up(nn::conv_transpose1d(
+                let resample = Resample::Up(crate::init::conv_transpose1d(
                     &lp / 2 / "conv",
                     c_in,
                     c_in,
@@ -324,7 +324,8 @@ impl TemporalUnet {
 
         let fp = p / "final_conv";
         let final_block = Conv1dBlock::new(&fp / "block", dim, dim, k);
-        let final_out = nn::conv1d(&fp / "out", dim, transition_dim, 1, Default::default());
+        let final_out =
+            crate::init::conv1d(&fp / "out", dim, transition_dim, 1, Default::default());
         Ok(Self {
             cfg: cfg.clone(),
             transition_dim,

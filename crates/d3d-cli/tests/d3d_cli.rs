@@ -1,0 +1,247 @@
+//! D3D through the CLI in seconds: `collect` a random Hopper dataset → `train --algo d3d
+//! --preset tiny` → `eval --run` at two drop rates × three estimation modes; `--resume`
+//! continues a 20-step run to 30; bad inputs (another env's run, a corrupt or missing
+//! checkpoint, a dataset of the wrong dims, an out-of-range target return) exit 2 with one line.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn d3d(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .args(args)
+        .output()
+        .expect("run d3d")
+}
+
+fn ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn fails(out: &Output, needle: &str) {
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    assert!(err.contains(needle), "`{needle}` not in: {err}");
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+fn steps_of(metrics: &Path) -> Vec<u64> {
+    std::fs::read_to_string(metrics)
+        .expect("metrics")
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("json line");
+            assert!(v["loss/diffusion"].is_f64() && v["loss/inverse"].is_f64());
+            assert!(v["time/it_per_sec"].is_f64());
+            v["step"].as_u64().expect("step")
+        })
+        .collect()
+}
+
+#[test]
+fn collect_train_resume_eval() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dir.path().join("hopper-random.hdf5");
+    ok(&d3d(&[
+        "collect",
+        "--env",
+        "Hopper-v4",
+        "--policy",
+        "random",
+        "--transitions",
+        "3000",
+        "--out",
+        s(&data),
+    ]));
+    let run = dir.path().join("run");
+    let train = |steps: &str, extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--algo",
+            "d3d",
+            "--env",
+            "Hopper-v4",
+            "--dataset",
+            s(&data),
+            "--preset",
+            "tiny",
+            "--steps",
+            steps,
+            "--out",
+            s(&run),
+        ];
+        a.extend_from_slice(extra);
+        d3d(&a)
+    };
+    ok(&train("20", &[]));
+    assert_eq!(steps_of(&run.join("metrics.jsonl")), [5, 10, 15, 20]);
+    // a second start without --resume is refused; --resume continues to 30
+    fails(&train("30", &[]), "--resume");
+    ok(&train("30", &["--resume"]));
+    assert_eq!(
+        steps_of(&run.join("metrics.jsonl")),
+        [5, 10, 15, 20, 25, 30]
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("model.json")).expect("meta"))
+            .expect("json");
+    assert_eq!(meta["step"], 30);
+
+    let json = dir.path().join("eval.json");
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--drop-rates",
+        "0,0.5",
+        "--estimation",
+        "iterative,direct,hold",
+        "--episodes",
+        "2",
+        "--json",
+        s(&json),
+    ]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_eq!(v["algo"], "d3d");
+    assert_eq!(v["env"], "Hopper-v4");
+    let r = v["results"].as_array().expect("results");
+    assert_eq!(r.len(), 6);
+    for (i, res) in r.iter().enumerate() {
+        let dropped = i >= 3;
+        assert_eq!(
+            res["drop_rate"].as_f64(),
+            Some(if dropped { 0.5 } else { 0.0 })
+        );
+        assert_eq!(
+            res["estimation"],
+            ["iterative", "direct", "hold"][i % 3],
+            "{res}"
+        );
+        assert_eq!(res["returns"].as_array().map(Vec::len), Some(2));
+        if dropped {
+            assert!(res["substitution_mae"].is_f64(), "setting {i}: {res}");
+        }
+    }
+
+    // bad inputs: one line, exit 2
+    fails(
+        &d3d(&[
+            "eval",
+            "--run",
+            s(&run),
+            "--env",
+            "Walker2d-v4",
+            "--episodes",
+            "1",
+        ]),
+        "Hopper-v4",
+    );
+    fails(
+        &d3d(&[
+            "eval",
+            "--run",
+            s(&run),
+            "--target-return",
+            "2.0",
+            "--episodes",
+            "1",
+        ]),
+        "target return",
+    );
+    // a dataset of other dims than the env's
+    fails(
+        &d3d(&[
+            "train",
+            "--algo",
+            "d3d",
+            "--env",
+            "Walker2d-v4",
+            "--dataset",
+            s(&data),
+            "--preset",
+            "tiny",
+            "--out",
+            s(&dir.path().join("w")),
+        ]),
+        "--dataset",
+    );
+    // a run folder of another env
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).expect("mkdir");
+    for f in [
+        "config.toml",
+        "model.json",
+        "model.safetensors",
+        "optim.safetensors",
+        "state.json",
+    ] {
+        std::fs::copy(run.join(f), other.join(f)).expect("copy");
+    }
+    let cfg = std::fs::read_to_string(other.join("config.toml")).expect("cfg");
+    std::fs::write(
+        other.join("config.toml"),
+        cfg.replace("Hopper-v4", "Walker2d-v4"),
+    )
+    .expect("write");
+    fails(
+        &d3d(&[
+            "eval",
+            "--run",
+            s(&other),
+            "--env",
+            "Hopper-v4",
+            "--episodes",
+            "1",
+        ]),
+        "Walker2d-v4",
+    );
+    fails(
+        &d3d(&[
+            "train",
+            "--algo",
+            "d3d",
+            "--env",
+            "Hopper-v4",
+            "--dataset",
+            s(&data),
+            "--out",
+            s(&other),
+            "--resume",
+        ]),
+        "Walker2d-v4",
+    );
+    // corrupt and missing checkpoints
+    std::fs::write(run.join("model.safetensors"), b"garbage").expect("write");
+    fails(
+        &d3d(&["eval", "--run", s(&run), "--episodes", "1"]),
+        "model.safetensors",
+    );
+    std::fs::remove_file(run.join("model.safetensors")).expect("rm");
+    fails(
+        &d3d(&["eval", "--run", s(&run), "--episodes", "1"]),
+        "checkpoint not found",
+    );
+    fails(
+        &d3d(&[
+            "eval",
+            "--run",
+            s(&dir.path().join("nothing")),
+            "--episodes",
+            "1",
+        ]),
+        "config.toml",
+    );
+}

@@ -1,0 +1,901 @@
+//! D3D, the model (paper §III-B, eqs. (4)–(8), Table II; Decision Diffuser's
+//! `GaussianInvDynDiffusion`, facts in reference-facts.md): the temporal U-Net ε_θ over state
+//! windows of H steps conditioned on the return R(τ) (classifier-free dropout), the inverse
+//! dynamics f_φ, trained together on L = ½ (diffusion + inverse dynamics) (eq. (8) as DD weighs
+//! it), with an EMA copy for evaluation; and [`DiffusionPlanner`], PREDICT of Algorithm 1
+//! (history inpainting, CFG pair in one batch, low temperature) for [`d3d_core::planning`].
+//!
+//! Training conditions the first c states of each window, c ~ U{1..=C} (the history the
+//! planner inpaints at evaluation; DD conditions only the first state), with loss weight 0 on
+//! them. States are normalized (CDF or Gaussian) for both networks; actions are not (the
+//! inverse dynamics regresses raw actions, its output linear as in DD).
+//!
+//! Deviations from DD, all stated: Adam without DD's gradient accumulation of 2; optional
+//! gradient-norm clipping (off in the `paper` preset, as DD's trainer); the optimizer is a plain
+//! Adam written here (same update as torch's) so its moments are saved and a resumed run is
+//! the uninterrupted one.
+
+use std::path::Path;
+
+use d3d_core::dataset::Dataset;
+use d3d_core::planning::Planner;
+use d3d_core::sequence::{Normalizer, NormalizerKind, ReturnConfig, SequenceData};
+use d3d_core::EnvError;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint;
+use crate::diffusion::Temperature;
+use crate::diffusion::{BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig};
+use crate::inverse::{InvDynConfig, InverseDynamics};
+use crate::td3::soft_update;
+use crate::unet::{TemporalUnet, UnetConfig};
+use crate::NnError;
+
+/// Model presets.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// D3D Table II: H = 100 (MuJoCo) / 20 (pen) / 40 (door, relocate, hammer), K = 200, U-Net
+    /// dim 128 mults (1, 4, 8), ω = 1.2, α = 0.5, C = 20 (10 for pen, where C = 20 would leave
+    /// no state to plan), 2e6 steps, inverse dynamics 1024 hidden; DDPM over all K steps.
+    Paper,
+    /// A CPU-sized model: H = 32, C = 8, dim 32 mults (1, 2), K = 100 sampled by DDIM in 5
+    /// steps, 100k steps (≈ 10 ms a decision, 30 train steps/s on one busy core; the reasons
+    /// and measurements are at `Preset::config`).
+    Cpu,
+    /// Seconds-long runs for tests: H = 8, C = 2, dim 8, K = 10.
+    Tiny,
+}
+
+/// Everything that defines a D3D run (saved as the run's `config.toml`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct D3dConfig {
+    /// Gymnasium ID of the task the model is for.
+    pub env: String,
+    /// The preset the values came from (informative).
+    pub preset: Preset,
+    /// Planning horizon H (states per window); ≥ C + 1 and a multiple of 2^(levels − 1).
+    pub horizon: usize,
+    /// History length C: the planner inpaints up to C past states (Table II: 20).
+    pub history: usize,
+    /// Diffusion steps K (Table II: 200).
+    pub diffusion_steps: usize,
+    /// The noise model ε_θ.
+    pub unet: UnetConfig,
+    /// The inverse dynamics f_φ.
+    pub invdyn: InvDynConfig,
+    /// Sampling at evaluation: guidance ω, temperature α, DDPM or DDIM.
+    pub sampler: SamplerConfig,
+    /// State normalizer (DD: empirical CDF to [−1, 1]).
+    pub normalizer: NormalizerKind,
+    /// Return-to-go discount and termination penalty (DD: γ 0.99, −100).
+    pub returns: ReturnConfig,
+    /// Adam learning rate (Table II: 2e-4).
+    pub lr: f64,
+    /// Windows (and inverse-dynamics pairs) per step (Table II: 32).
+    pub batch_size: usize,
+    /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
+    pub grad_clip: Option<f64>,
+    /// EMA decay of the evaluation copy (DD: 0.995).
+    pub ema_decay: f64,
+    /// EMA update every this many steps (DD: 10).
+    pub ema_every: usize,
+    /// Before this step the EMA copy is reset to the weights at each update (DD: 2000).
+    pub ema_start: usize,
+    /// Total training steps (Table II: 2e6).
+    pub train_steps: usize,
+    /// Checkpoint (model, EMA, optimizer, RNG) every this many steps.
+    pub checkpoint_every: usize,
+    /// One `metrics.jsonl` line every this many steps.
+    pub log_every: usize,
+    /// Normalized return R(τ) the planner conditions on (DD: 0.9); in [0, 1.5].
+    pub target_return: f64,
+    /// Seed of the weights, the data sampling and the diffusion noise of training.
+    pub seed: u64,
+}
+
+impl Preset {
+    /// The preset's configuration for `env`.
+    ///
+    /// `cpu`: H = 32, C = 8, U-Net dim 32 with mults (1, 2) (two levels: 8 residual blocks
+    /// instead of 12), K = 100 sampled with DDIM in 5 steps (η = 0, cold start: the [`Planner`]
+    /// calls carry no env identity to warm-start from), inverse dynamics 256 hidden, batch 32,
+    /// gradient-norm clip 1.0 (a small model at lr 2e-4 is stable without it, the clip guards
+    /// the first steps), EMA from step 2000, 100k steps. Why: one decision (the CFG pair, 2
+    /// rows, 5 U-Net calls + f_φ) must take ≤ 8 ms on 2 threads so that 10 episodes × 1000
+    /// steps evaluate in minutes, and a Hopper model must train in about an hour; a libtorch
+    /// CPU forward of this size is bound by per-op overhead, so levels and sampler steps are
+    /// what cost. H = 32 still covers drop runs of 24 steps past an 8-state history.
+    /// Measured (`bench_cpu_preset` in tests/d3d_model.rs, release, Hopper dims, on a 2-core
+    /// machine with both cores busy with two other training processes, so an upper bound):
+    /// 1 thread: one decision 10.8 ms, a train step 41 ms (10 envs batched: 28 ms per step);
+    /// mults (1, 2, 4) with DDIM 10 took 41 ms / 60 ms, with DDIM 5 21 ms / 61 ms. 2 threads on
+    /// the busy machine were slower (139 ms / 111 ms: the threads wait on each other). Through
+    /// `d3d train --preset cpu` (release, Hopper, same busy machine): 30 steps/s on 1 thread
+    /// (≈ 108k steps an hour), 3.7 steps/s on 2; uncontended cores should roughly halve the
+    /// 1-thread times.
+    pub fn config(self, env: &str) -> D3dConfig {
+        let base = D3dConfig {
+            env: env.to_string(),
+            preset: self,
+            horizon: 100,
+            history: 20,
+            diffusion_steps: 200,
+            unet: UnetConfig::default(),
+            invdyn: InvDynConfig::default(),
+            sampler: SamplerConfig::default(),
+            normalizer: NormalizerKind::Cdf,
+            returns: ReturnConfig::default(),
+            lr: 2e-4,
+            batch_size: 32,
+            grad_clip: None,
+            ema_decay: 0.995,
+            ema_every: 10,
+            ema_start: 2000,
+            train_steps: 2_000_000,
+            checkpoint_every: 10_000,
+            log_every: 1000,
+            target_return: 0.9,
+            seed: 0,
+        };
+        match self {
+            Preset::Paper => {
+                let horizon = if env.starts_with("AdroitHandPen") {
+                    20
+                } else if env.starts_with("AdroitHand") {
+                    40
+                } else {
+                    100
+                };
+                D3dConfig {
+                    horizon,
+                    history: 20.min(horizon / 2),
+                    ..base
+                }
+            }
+            Preset::Cpu => D3dConfig {
+                horizon: 32,
+                history: 8,
+                diffusion_steps: 100,
+                unet: UnetConfig {
+                    dim: 32,
+                    dim_mults: vec![1, 2],
+                    ..UnetConfig::default()
+                },
+                invdyn: InvDynConfig {
+                    hidden: 256,
+                    layers: 3,
+                },
+                sampler: SamplerConfig {
+                    sampler: Sampler::Ddim { steps: 5, eta: 0.0 },
+                    ..SamplerConfig::default()
+                },
+                grad_clip: Some(1.0),
+                train_steps: 100_000,
+                checkpoint_every: 5000,
+                log_every: 500,
+                ..base
+            },
+            Preset::Tiny => D3dConfig {
+                horizon: 8,
+                history: 2,
+                diffusion_steps: 10,
+                unet: UnetConfig {
+                    dim: 8,
+                    dim_mults: vec![1, 2],
+                    ..UnetConfig::default()
+                },
+                invdyn: InvDynConfig {
+                    hidden: 32,
+                    layers: 3,
+                },
+                sampler: SamplerConfig {
+                    sampler: Sampler::Ddim { steps: 5, eta: 0.0 },
+                    temperature: Temperature::PaperVariance { alpha: 0.5 },
+                    ..SamplerConfig::default()
+                },
+                batch_size: 8,
+                lr: 1e-3,
+                grad_clip: Some(1.0),
+                ema_start: 100,
+                train_steps: 30,
+                checkpoint_every: 10,
+                log_every: 5,
+                ..base
+            },
+        }
+    }
+}
+
+impl D3dConfig {
+    /// Checks every value the model cannot be built or run with (one message naming the field).
+    pub fn validate(&self) -> Result<(), NnError> {
+        let bad = |m: String| Err(NnError::Invalid(format!("d3d config: {m}")));
+        if !(0.0..=1.5).contains(&self.target_return) {
+            return bad(format!(
+                "target return {} must lie in [0, 1.5] (returns are normalized to [0, 1))",
+                self.target_return
+            ));
+        }
+        if self.history < 1 {
+            return bad("history C must be at least 1".into());
+        }
+        if self.horizon < self.history + 1 {
+            return bad(format!(
+                "horizon shorter than the history: H = {} must be at least C + 1 = {}",
+                self.horizon,
+                self.history + 1
+            ));
+        }
+        self.unet.validate()?;
+        self.unet.check_horizon(self.horizon as i64)?;
+        self.sampler.validate()?;
+        if self.diffusion_steps < 1 {
+            return bad("diffusion steps K must be at least 1".into());
+        }
+        if self.batch_size < 1 || !self.lr.is_finite() || self.lr <= 0.0 {
+            return bad(format!(
+                "batch size {} and learning rate {} must be positive",
+                self.batch_size, self.lr
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.ema_decay) || self.ema_every < 1 {
+            return bad(format!(
+                "EMA decay {} must lie in [0, 1] and ema_every {} be ≥ 1",
+                self.ema_decay, self.ema_every
+            ));
+        }
+        if let Some(c) = self.grad_clip {
+            if !c.is_finite() || c <= 0.0 {
+                return bad(format!("grad_clip {c} must be positive"));
+            }
+        }
+        if self.invdyn.layers < 1 || self.invdyn.hidden < 1 {
+            return bad("inverse dynamics layers and hidden must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// What a trained model needs beyond its config: dims, the fitted normalizer and the return
+/// scale (saved as `model.json` beside the weights).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelMeta {
+    pub env: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// State normalizer fitted on the dataset's observations.
+    pub normalizer: Normalizer,
+    /// R(τ) = return-to-go / return_scale ∈ [0, 1) on the dataset.
+    pub return_scale: f64,
+    /// Training steps done when saved.
+    pub step: usize,
+}
+
+/// One training batch: state windows with returns and history lengths, and transition pairs.
+#[derive(Debug)]
+pub struct SequenceBatch {
+    /// Normalized windows [B, H, obs].
+    pub states: Tensor,
+    /// R(τ): [B, 1].
+    pub returns: Tensor,
+    /// States conditioned (inpainted, loss weight 0) per window: [B] int64 in 1..=C.
+    pub history: Tensor,
+    /// Inverse dynamics pairs: s_t, s_{t+1} normalized [B, obs], a_t [B, act].
+    pub s: Tensor,
+    pub s_next: Tensor,
+    pub a: Tensor,
+}
+
+/// A dataset ready for training: windows, normalized states on the device, transition pairs.
+pub struct TrainData {
+    pub seq: SequenceData,
+    /// Normalized observations [N, obs].
+    obs: Tensor,
+    /// Actions [N, act].
+    act: Tensor,
+    /// Rows i whose next row i + 1 is in the same episode.
+    pairs: Vec<i64>,
+}
+
+impl TrainData {
+    /// Cuts `ds` into windows of the config's horizon and normalizes its states.
+    pub fn new(
+        ds: &Dataset,
+        cfg: &D3dConfig,
+        normalizer: &Normalizer,
+        device: Device,
+    ) -> Result<Self, NnError> {
+        let seq = SequenceData::new(ds, cfg.horizon, &cfg.returns);
+        if seq.windows.is_empty() {
+            return Err(NnError::Invalid("dataset: no transitions".into()));
+        }
+        let pairs: Vec<i64> = seq
+            .episodes
+            .iter()
+            .flat_map(|e| (e.start..e.end.saturating_sub(1)).map(|i| i as i64))
+            .collect();
+        if pairs.is_empty() {
+            return Err(NnError::Invalid(
+                "dataset: no episode has two steps (the inverse dynamics needs (s, a, s') pairs)"
+                    .into(),
+            ));
+        }
+        let norm: Vec<f32> = ds
+            .observations
+            .iter()
+            .enumerate()
+            .map(|(i, x)| normalizer.normalize_one(i % ds.obs_dim, f64::from(*x)) as f32)
+            .collect();
+        let n = ds.len() as i64;
+        let obs = Tensor::from_slice(&norm)
+            .reshape([n, ds.obs_dim as i64])
+            .to_device(device);
+        let act = Tensor::from_slice(&ds.actions)
+            .reshape([n, ds.act_dim as i64])
+            .to_device(device);
+        Ok(Self {
+            seq,
+            obs,
+            act,
+            pairs,
+        })
+    }
+
+    /// `batch` windows (uniform over all window starts) and `batch` transition pairs, with the
+    /// conditioned history length c ~ U{1..=history} per window.
+    pub fn sample(&self, rng: &mut ChaCha8Rng, batch: usize, history: usize) -> SequenceBatch {
+        let h = self.seq.horizon as i64;
+        let dev = self.obs.device();
+        let mut rows = Vec::with_capacity(batch * self.seq.horizon);
+        let mut returns = Vec::with_capacity(batch);
+        let mut lengths = Vec::with_capacity(batch);
+        for _ in 0..batch {
+            let w = rng.random_range(0..self.seq.windows.len());
+            rows.extend(self.seq.window_rows(w).into_iter().map(|r| r as i64));
+            returns.push(self.seq.window_return(w) as f32);
+            lengths.push(rng.random_range(1..=history) as i64);
+        }
+        let pair_rows: Vec<i64> = (0..batch)
+            .map(|_| self.pairs[rng.random_range(0..self.pairs.len())])
+            .collect();
+        let b = batch as i64;
+        let obs_dim = self.obs.size()[1];
+        let idx = Tensor::from_slice(&rows).to_device(dev);
+        let pidx = Tensor::from_slice(&pair_rows).to_device(dev);
+        SequenceBatch {
+            states: self.obs.index_select(0, &idx).reshape([b, h, obs_dim]),
+            returns: Tensor::from_slice(&returns).reshape([b, 1]).to_device(dev),
+            history: Tensor::from_slice(&lengths).to_device(dev),
+            s: self.obs.index_select(0, &pidx),
+            s_next: self.obs.index_select(0, &(&pidx + 1)),
+            a: self.act.index_select(0, &pidx),
+        }
+    }
+}
+
+/// The loss terms of one step (eq. (8)).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Losses {
+    pub diffusion: f64,
+    pub inverse: f64,
+}
+
+/// Adam (Kingma & Ba 2015, torch's defaults β = (0.9, 0.999), ε = 1e-8, no weight decay) whose
+/// moments can be saved: `tch::nn::Optimizer` does not expose them.
+struct Adam {
+    /// (name, parameter, m, v), sorted by name.
+    params: Vec<(String, Tensor, Tensor, Tensor)>,
+    t: usize,
+}
+
+const ADAM_B1: f64 = 0.9;
+const ADAM_B2: f64 = 0.999;
+const ADAM_EPS: f64 = 1e-8;
+
+impl Adam {
+    fn new(vs: &VarStore) -> Self {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let params = vars
+            .into_iter()
+            .map(|(n, p)| {
+                let (m, v) = (p.zeros_like(), p.zeros_like());
+                (n, p, m, v)
+            })
+            .collect();
+        Self { params, t: 0 }
+    }
+
+    fn zero_grad(&mut self) {
+        for (_, p, _, _) in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// One update from the gradients in place, after clipping their global norm to `clip`.
+    fn step(&mut self, lr: f64, clip: Option<f64>) {
+        self.t += 1;
+        let t = self.t as i32;
+        tch::no_grad(|| {
+            let grads: Vec<Option<Tensor>> = self
+                .params
+                .iter()
+                .map(|(_, p, _, _)| {
+                    let g = p.grad();
+                    g.defined().then_some(g)
+                })
+                .collect();
+            let scale = clip.map_or(1.0, |c| {
+                // one host sync for the global norm
+                let sq: Vec<Tensor> = grads
+                    .iter()
+                    .flatten()
+                    .map(|g| g.square().sum(Kind::Float))
+                    .collect();
+                if sq.is_empty() {
+                    return 1.0;
+                }
+                let norm = Tensor::stack(&sq, 0)
+                    .sum(Kind::Float)
+                    .sqrt()
+                    .double_value(&[]);
+                if norm > c {
+                    c / (norm + 1e-6)
+                } else {
+                    1.0
+                }
+            });
+            let bc1 = 1.0 - ADAM_B1.powi(t);
+            let bc2 = 1.0 - ADAM_B2.powi(t);
+            for ((_, p, m, v), g) in self.params.iter_mut().zip(grads) {
+                let Some(g) = g else { continue };
+                let g = g * scale;
+                let _ = m.g_mul_scalar_(ADAM_B1).g_add_(&(&g * (1.0 - ADAM_B1)));
+                let _ = v
+                    .g_mul_scalar_(ADAM_B2)
+                    .g_add_(&(g.square() * (1.0 - ADAM_B2)));
+                let denom = (&*v / bc2).sqrt() + ADAM_EPS;
+                let _ = p.g_sub_(&(&*m / denom * (lr / bc1)));
+            }
+        });
+    }
+
+    /// The moments as named tensors (`m.<name>`, `v.<name>`).
+    fn named(&self) -> Vec<(String, Tensor)> {
+        self.params
+            .iter()
+            .flat_map(|(n, _, m, v)| {
+                [
+                    (format!("m.{n}"), m.to_device(Device::Cpu)),
+                    (format!("v.{n}"), v.to_device(Device::Cpu)),
+                ]
+            })
+            .collect()
+    }
+
+    fn load(&mut self, path: &Path, t: usize) -> Result<(), NnError> {
+        let tensors = Tensor::read_safetensors(path)
+            .map_err(|e| NnError::file(path, format!("not a readable safetensors file ({e})")))?;
+        let map: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+        for (n, _, m, v) in &mut self.params {
+            for (key, dst) in [(format!("m.{n}"), m), (format!("v.{n}"), v)] {
+                let src = map
+                    .get(&key)
+                    .ok_or_else(|| NnError::file(path, format!("missing tensor `{key}`")))?;
+                if src.size() != dst.size() {
+                    return Err(NnError::file(path, format!("tensor `{key}` mis-shaped")));
+                }
+                tch::no_grad(|| dst.copy_(&src.to_device(dst.device())));
+            }
+        }
+        self.t = t;
+        Ok(())
+    }
+}
+
+/// The D3D networks with their EMA copy, optimizer, schedule, normalizer and return scale.
+pub struct D3dModel {
+    pub cfg: D3dConfig,
+    pub meta: ModelMeta,
+    vs: VarStore,
+    unet: TemporalUnet,
+    inv: InverseDynamics,
+    ema_vs: VarStore,
+    ema_unet: TemporalUnet,
+    ema_inv: InverseDynamics,
+    opt: Adam,
+    schedule: BetaSchedule,
+}
+
+/// File names inside a run folder.
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const META_FILE: &str = "model.json";
+pub const OPTIM_FILE: &str = "optim.safetensors";
+pub const CONFIG_FILE: &str = "config.toml";
+
+impl D3dModel {
+    /// Fresh networks (seeded by `cfg.seed`) for the dims and normalizer of `meta`.
+    pub fn new(cfg: &D3dConfig, meta: ModelMeta, device: Device) -> Result<Self, NnError> {
+        cfg.validate()?;
+        if meta.normalizer.dim() != meta.obs_dim {
+            return Err(NnError::Invalid(format!(
+                "model: normalizer of {} dims for {} observation dims",
+                meta.normalizer.dim(),
+                meta.obs_dim
+            )));
+        }
+        tch::manual_seed(cfg.seed as i64);
+        let (obs, act) = (meta.obs_dim as i64, meta.act_dim as i64);
+        let vs = VarStore::new(device);
+        let unet = TemporalUnet::new(&(vs.root() / "unet"), obs, &cfg.unet)?;
+        let inv = InverseDynamics::new(vs.root() / "inv", obs, act, &cfg.invdyn)?;
+        let mut ema_vs = VarStore::new(device);
+        let ema_unet = TemporalUnet::new(&(ema_vs.root() / "unet"), obs, &cfg.unet)?;
+        let ema_inv = InverseDynamics::new(ema_vs.root() / "inv", obs, act, &cfg.invdyn)?;
+        ema_vs.freeze();
+        soft_update(&mut ema_vs, &vs, 1.0);
+        let opt = Adam::new(&vs);
+        let schedule = BetaSchedule::cosine(cfg.diffusion_steps)?.to_device(device);
+        Ok(Self {
+            cfg: cfg.clone(),
+            meta,
+            vs,
+            unet,
+            inv,
+            ema_vs,
+            ema_unet,
+            ema_inv,
+            opt,
+            schedule,
+        })
+    }
+
+    /// The normalizer and return scale of `ds` under `cfg` (the model's [`ModelMeta`]).
+    pub fn fit_meta(ds: &Dataset, cfg: &D3dConfig) -> ModelMeta {
+        let seq = SequenceData::new(ds, 1, &cfg.returns);
+        ModelMeta {
+            env: cfg.env.clone(),
+            obs_dim: ds.obs_dim,
+            act_dim: ds.act_dim,
+            normalizer: Normalizer::fit(cfg.normalizer, &ds.observations, ds.obs_dim),
+            return_scale: seq.return_scale,
+            step: 0,
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Training steps done.
+    pub fn step(&self) -> usize {
+        self.meta.step
+    }
+
+    /// One gradient step on L = ½ (‖ε − ε_θ(x_k, (1−β)R, k)‖² + ‖a − f_φ(s, s')‖²), the first
+    /// b.history states of each window inpainted with loss weight 0; then the EMA update (every
+    /// `ema_every` steps: a copy before `ema_start`, Polyak averaging after).
+    pub fn train_step(&mut self, b: &SequenceBatch) -> Result<Losses, NnError> {
+        let c = self.cfg.history as i64;
+        let h = self.cfg.horizon as i64;
+        let bsz = b.states.size()[0];
+        let inpaint = Inpaint::prefix(&b.states.narrow(1, 0, c), &b.history, h)?;
+        let t = self.schedule.sample_t(bsz);
+        let diffusion = {
+            let unet = &self.unet;
+            let r = &b.returns;
+            let model = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(r), false, true);
+            self.schedule
+                .p_losses(&model, &b.states, &t, Some(&inpaint))
+        };
+        let inverse = self.inv.loss(&b.s, &b.s_next, &b.a);
+        let loss = (&diffusion + &inverse) * 0.5;
+        self.opt.zero_grad();
+        loss.backward();
+        self.opt.step(self.cfg.lr, self.cfg.grad_clip);
+        self.meta.step += 1;
+        if self.meta.step.is_multiple_of(self.cfg.ema_every) {
+            let tau = if self.meta.step < self.cfg.ema_start {
+                1.0
+            } else {
+                1.0 - self.cfg.ema_decay
+            };
+            soft_update(&mut self.ema_vs, &self.vs, tau);
+        }
+        let losses = Losses {
+            diffusion: diffusion.double_value(&[]),
+            inverse: inverse.double_value(&[]),
+        };
+        if !losses.diffusion.is_finite() || !losses.inverse.is_finite() {
+            return Err(NnError::Invalid(format!(
+                "training diverged at step {}: loss {losses:?}",
+                self.meta.step
+            )));
+        }
+        Ok(losses)
+    }
+
+    /// Draws plans in the normalized space with the EMA networks, conditioned on `returns`.
+    /// history: [N, C, obs] normalized (rows past each length ignored), lengths: [N] int64 in
+    /// 1..=C, returns: [N, 1] -> [N, H, obs]. `seed` seeds libtorch's generator first.
+    pub fn sample_normalized(
+        &self,
+        history: &Tensor,
+        lengths: &Tensor,
+        returns: &Tensor,
+        seed: Option<i64>,
+    ) -> Result<Tensor, NnError> {
+        let n = history.size()[0];
+        let h = self.cfg.horizon as i64;
+        let obs = self.meta.obs_dim as i64;
+        let inpaint = Inpaint::prefix(history, lengths, h)?;
+        let opts = SampleOpts {
+            inpaint: Some(&inpaint),
+            seed,
+            ..SampleOpts::new([n, h, obs])
+        };
+        tch::no_grad(|| match self.cfg.sampler.guidance {
+            Guidance::Cfg { .. } => {
+                let eps = self.ema_unet.guided_eps(returns);
+                self.schedule.sample(&eps, &self.cfg.sampler, &opts)
+            }
+            Guidance::Plain => {
+                let unet = &self.ema_unet;
+                let eps = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(returns), false, false);
+                self.schedule.sample(&eps, &self.cfg.sampler, &opts)
+            }
+        })
+    }
+
+    /// f_φ (EMA) on normalized states: s, s_next [N, obs] -> [N, act]
+    pub fn inverse_normalized(&self, s: &Tensor, s_next: &Tensor) -> Tensor {
+        tch::no_grad(|| self.ema_inv.act(s, s_next))
+    }
+
+    /// f_φ (trained weights, not the EMA) on normalized states: s, s_next [N, obs] -> [N, act]
+    pub fn inverse_raw(&self, s: &Tensor, s_next: &Tensor) -> Tensor {
+        tch::no_grad(|| self.inv.act(s, s_next))
+    }
+
+    /// Writes `model.safetensors` (weights `model.*`, EMA `ema.*`), `optim.safetensors` (Adam
+    /// moments) and `model.json` (meta) into `dir`, each atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), NnError> {
+        checkpoint::save(
+            &dir.join(MODEL_FILE),
+            &[("model", &self.vs), ("ema", &self.ema_vs)],
+        )?;
+        let optim = dir.join(OPTIM_FILE);
+        let tmp = tempfile::Builder::new()
+            .suffix(".safetensors")
+            .tempfile_in(dir)
+            .map_err(|e| NnError::file(dir, e))?;
+        Tensor::write_safetensors(&self.opt.named(), tmp.path())
+            .map_err(|e| NnError::file(&optim, e))?;
+        tmp.persist(&optim).map_err(|e| NnError::file(&optim, e))?;
+        let meta = dir.join(META_FILE);
+        let text = serde_json::to_string(&self.meta).map_err(|e| NnError::file(&meta, e))?;
+        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| NnError::file(dir, e))?;
+        std::io::Write::write_all(&mut tmp, text.as_bytes())
+            .map_err(|e| NnError::file(&meta, e))?;
+        tmp.persist(&meta).map_err(|e| NnError::file(&meta, e))?;
+        Ok(())
+    }
+
+    /// Rebuilds a saved model from its run folder: `config.toml`, `model.json`,
+    /// `model.safetensors` (and the optimizer moments when `with_optimizer`).
+    pub fn load(dir: &Path, device: Device, with_optimizer: bool) -> Result<Self, NnError> {
+        let cfg = read_config(dir)?;
+        let meta_path = dir.join(META_FILE);
+        let text = std::fs::read_to_string(&meta_path)
+            .map_err(|e| NnError::file(&meta_path, format!("cannot read ({e})")))?;
+        let meta: ModelMeta = serde_json::from_str(&text)
+            .map_err(|e| NnError::file(&meta_path, format!("bad model metadata ({e})")))?;
+        let step = meta.step;
+        let mut m = Self::new(&cfg, meta, device)?;
+        checkpoint::load(
+            &dir.join(MODEL_FILE),
+            &mut [("model", &mut m.vs), ("ema", &mut m.ema_vs)],
+        )?;
+        if with_optimizer {
+            m.opt.load(&dir.join(OPTIM_FILE), step)?;
+        }
+        Ok(m)
+    }
+}
+
+/// Reads and validates a run folder's `config.toml`.
+pub fn read_config(dir: &Path) -> Result<D3dConfig, NnError> {
+    let path = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| NnError::file(&path, format!("cannot read ({e})")))?;
+    let cfg: D3dConfig = toml::from_str(&text)
+        .map_err(|e| NnError::file(&path, format!("not a D3D config ({e})")))?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// PREDICT and f_φ of Algorithm 1 on a trained model, batched over envs.
+pub struct DiffusionPlanner {
+    pub model: D3dModel,
+    /// R(τ) every plan is conditioned on (normalized, in [0, 1.5]).
+    pub target_return: f64,
+    /// Clamp actions to these bounds (the env's), when set.
+    pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+fn planner_err(e: impl std::fmt::Display) -> EnvError {
+    EnvError::Invalid(format!("d3d planner: {e}"))
+}
+
+impl DiffusionPlanner {
+    /// A planner on `model` with its config's target return.
+    pub fn new(model: D3dModel) -> Self {
+        let target_return = model.cfg.target_return;
+        Self {
+            model,
+            target_return,
+            action_bounds: None,
+        }
+    }
+
+    /// Overrides the target return (errors outside [0, 1.5]).
+    pub fn with_target_return(mut self, r: f64) -> Result<Self, NnError> {
+        if !(0.0..=1.5).contains(&r) {
+            return Err(NnError::Invalid(format!(
+                "target return {r} must lie in [0, 1.5] (returns are normalized to [0, 1))"
+            )));
+        }
+        self.target_return = r;
+        Ok(self)
+    }
+
+    fn normalized(&self, states: &[&Vec<f64>]) -> Result<Tensor, EnvError> {
+        let d = self.model.meta.obs_dim;
+        let mut flat = Vec::with_capacity(states.len() * d);
+        for s in states {
+            if s.len() != d {
+                return Err(EnvError::Dimension {
+                    what: "d3d planner state".into(),
+                    expected: d,
+                    got: s.len(),
+                });
+            }
+            flat.extend(
+                s.iter()
+                    .enumerate()
+                    .map(|(j, x)| self.model.meta.normalizer.normalize_one(j, *x) as f32),
+            );
+        }
+        Ok(Tensor::from_slice(&flat)
+            .reshape([states.len() as i64, d as i64])
+            .to_device(self.model.device()))
+    }
+}
+
+impl Planner for DiffusionPlanner {
+    fn horizon(&self) -> usize {
+        self.model.cfg.horizon
+    }
+
+    fn history(&self) -> usize {
+        self.model.cfg.history
+    }
+
+    fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+        let (h, c, d) = (self.horizon(), self.history(), self.model.meta.obs_dim);
+        let n = hist.len();
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let pad = vec![0.0; d];
+        let mut rows: Vec<&Vec<f64>> = Vec::with_capacity(n * c);
+        let mut lengths = Vec::with_capacity(n);
+        for hs in hist {
+            if hs.is_empty() || hs.len() > c {
+                return Err(planner_err(format!(
+                    "a history of {} states (expected 1..={c})",
+                    hs.len()
+                )));
+            }
+            rows.extend(hs.iter());
+            rows.extend(std::iter::repeat_n(&pad, c - hs.len()));
+            lengths.push(hs.len() as i64);
+        }
+        let dev = self.model.device();
+        let history = self
+            .normalized(&rows)?
+            .reshape([n as i64, c as i64, d as i64]);
+        let lengths = Tensor::from_slice(&lengths).to_device(dev);
+        let returns = Tensor::full([n as i64, 1], self.target_return, (Kind::Float, dev));
+        let x = self
+            .model
+            .sample_normalized(&history, &lengths, &returns, None)
+            .map_err(planner_err)?;
+        let flat: Vec<f32> =
+            Vec::<f32>::try_from(x.to_device(Device::Cpu).flatten(0, -1)).map_err(planner_err)?;
+        let norm = &self.model.meta.normalizer;
+        Ok(hist
+            .iter()
+            .enumerate()
+            .map(|(i, hs)| {
+                (0..h)
+                    .map(|k| match hs.get(k) {
+                        // the inpainted history, exactly as given
+                        Some(s) => s.clone(),
+                        None => (0..d)
+                            .map(|j| norm.unnormalize_one(j, f64::from(flat[(i * h + k) * d + j])))
+                            .collect(),
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
+    fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError> {
+        if pairs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let s = self.normalized(&pairs.iter().map(|p| &p.0).collect::<Vec<_>>())?;
+        let s2 = self.normalized(&pairs.iter().map(|p| &p.1).collect::<Vec<_>>())?;
+        let a = self
+            .model
+            .inverse_normalized(&s, &s2)
+            .to_device(Device::Cpu);
+        let act = self.model.meta.act_dim;
+        let flat: Vec<f32> = Vec::<f32>::try_from(a.flatten(0, -1)).map_err(planner_err)?;
+        Ok(flat
+            .chunks(act)
+            .map(|row| match &self.action_bounds {
+                Some((lo, hi)) => row
+                    .iter()
+                    .zip(lo.iter().zip(hi))
+                    .map(|(x, (l, u))| x.clamp(*l, *u))
+                    .collect(),
+                None => row.to_vec(),
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_bad_values_are_named() {
+        for p in [Preset::Paper, Preset::Cpu, Preset::Tiny] {
+            for env in ["Hopper-v4", "AdroitHandPen-v1", "AdroitHandDoor-v1"] {
+                p.config(env).validate().expect("preset is valid");
+            }
+        }
+        let mut c = Preset::Tiny.config("Hopper-v4");
+        c.target_return = 2.0;
+        assert!(c.validate().is_err());
+        let mut c = Preset::Tiny.config("Hopper-v4");
+        c.history = 8;
+        let e = c.validate().expect_err("H = C");
+        assert!(
+            e.to_string().contains("horizon shorter than the history"),
+            "{e}"
+        );
+        let mut c = Preset::Tiny.config("Hopper-v4");
+        c.horizon = 9;
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn config_round_trips_through_toml() {
+        for p in [Preset::Paper, Preset::Cpu, Preset::Tiny] {
+            let c = p.config("Hopper-v4");
+            let text = toml::to_string(&c).expect("toml");
+            let back: D3dConfig = toml::from_str(&text).expect("parse");
+            assert_eq!(back, c);
+        }
+    }
+}

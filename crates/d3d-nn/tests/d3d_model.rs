@@ -1,0 +1,368 @@
+//! The D3D model (d3d-nn `d3d`, `d3d_train`) on problems with known answers:
+//! - a tiny model overfits one fixed smooth 3-D trajectory, and the sampler (DDPM and DDIM)
+//!   conditioned on its first state reproduces it;
+//! - the inverse dynamics recovers the actions of a linear system s' = A s + B a;
+//! - config errors, save/load, the planner's contract (history kept exactly), and a resumed
+//!   training run equal to the uninterrupted one;
+//! - `bench_cpu_preset` (ignored; `cargo test --release -p d3d-nn --test d3d_model -- --ignored
+//!   --nocapture`) times one decision and one train step of the `cpu` preset at Hopper's dims.
+
+use std::time::Instant;
+
+use d3d_core::planning::Planner;
+use d3d_core::sequence::Normalizer;
+use d3d_core::Dataset;
+use d3d_nn::d3d::{
+    D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch, TrainData,
+};
+use d3d_nn::d3d_train::train_d3d;
+use d3d_nn::diffusion::Sampler;
+use d3d_nn::unet::UnetConfig;
+use rand::{Rng, SeedableRng};
+use tch::{Device, Kind, Tensor};
+
+/// libtorch has one global generator: tests that seed and sample hold this lock.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn setup() -> std::sync::MutexGuard<'static, ()> {
+    tch::set_num_threads(1);
+    TORCH_RNG
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+fn identity_meta(obs: usize, act: usize) -> ModelMeta {
+    ModelMeta {
+        env: "Toy-v0".into(),
+        obs_dim: obs,
+        act_dim: act,
+        normalizer: Normalizer::Gaussian {
+            mean: vec![0.0; obs],
+            std: vec![1.0; obs],
+        },
+        return_scale: 1.0,
+        step: 0,
+    }
+}
+
+fn tiny(env: &str) -> D3dConfig {
+    D3dConfig {
+        env: env.into(),
+        ..Preset::Tiny.config(env)
+    }
+}
+
+/// A linear system s' = A s + B a with uniform actions in [−1, 1]: episodes of 50 steps.
+fn linear_dataset(episodes: usize, seed: u64) -> (Dataset, [[f32; 3]; 3], [[f32; 2]; 3]) {
+    let a = [[0.9, 0.1, 0.0], [-0.1, 0.9, 0.05], [0.0, 0.0, 0.95]];
+    let b = [[0.5, 0.0], [0.0, 0.4], [0.3, -0.3]];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (mut obs, mut act, mut rew, mut term, mut tout) = (vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..episodes {
+        let mut s = [
+            rng.random_range(-1.0..1.0f32),
+            rng.random_range(-1.0..1.0),
+            0.0,
+        ];
+        for t in 0..50 {
+            let u = [
+                rng.random_range(-1.0..1.0f32),
+                rng.random_range(-1.0..1.0f32),
+            ];
+            obs.extend_from_slice(&s);
+            act.extend_from_slice(&u);
+            rew.push(1.0 - s[0].abs());
+            term.push(false);
+            tout.push(t == 49);
+            let mut n = [0.0f32; 3];
+            for i in 0..3 {
+                n[i] = (0..3).map(|j| a[i][j] * s[j]).sum::<f32>()
+                    + (0..2).map(|j| b[i][j] * u[j]).sum::<f32>();
+            }
+            s = n;
+        }
+    }
+    let ds = Dataset::new(3, 2, obs, act, rew, term, tout).expect("dataset");
+    (ds, a, b)
+}
+
+#[test]
+fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
+    let _g = setup();
+    let h = 8i64;
+    let mut cfg = tiny("Toy-v0");
+    cfg.unet = UnetConfig {
+        dim: 16,
+        dim_mults: vec![1, 2],
+        condition_dropout: 0.0,
+        ..UnetConfig::default()
+    };
+    cfg.diffusion_steps = 20;
+    cfg.lr = 2e-3;
+    cfg.ema_every = 1;
+    cfg.ema_start = usize::MAX;
+    let mut model = D3dModel::new(&cfg, identity_meta(3, 1), Device::Cpu).expect("model");
+    // s_t = (0.8 sin(0.4t), 0.8 cos(0.4t), 0.5 sin(0.2t)), t = 0..8
+    let traj: Vec<f32> = (0..h)
+        .flat_map(|t| {
+            let t = t as f32;
+            [
+                0.8 * (0.4 * t).sin(),
+                0.8 * (0.4 * t).cos(),
+                0.5 * (0.2 * t).sin(),
+            ]
+        })
+        .collect();
+    let x = Tensor::from_slice(&traj).reshape([1, h, 3]);
+    let b = 16;
+    let batch = SequenceBatch {
+        states: x.repeat([b, 1, 1]),
+        returns: Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
+        history: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
+        s: x.narrow(1, 0, 1).squeeze_dim(1).repeat([b, 1]),
+        s_next: x.narrow(1, 1, 1).squeeze_dim(1).repeat([b, 1]),
+        a: Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)),
+    };
+    tch::manual_seed(0);
+    let mut last = 0.0;
+    for _ in 0..1500 {
+        last = model.train_step(&batch).expect("step").diffusion;
+    }
+    assert!(last < 0.05, "diffusion loss {last}");
+    let hist = x.narrow(1, 0, cfg.history as i64);
+    let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
+    let returns = Tensor::full([4, 1], 0.5, (Kind::Float, Device::Cpu));
+    for sampler in [
+        Sampler::Ddpm,
+        Sampler::Ddim {
+            steps: 10,
+            eta: 0.0,
+        },
+    ] {
+        model.cfg.sampler.sampler = sampler.clone();
+        let got = model
+            .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, Some(1))
+            .expect("sample");
+        let err = (got - x.repeat([4, 1, 1])).abs().max().double_value(&[]);
+        eprintln!("{sampler:?}: max error {err:.4}");
+        // tolerance: 0.1 on a trajectory of amplitude 0.8 (DDPM keeps α-scaled noise)
+        assert!(err < 0.1, "{sampler:?}: max error {err}");
+    }
+}
+
+#[test]
+fn inverse_dynamics_recovers_the_actions_of_a_linear_system() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(40, 1);
+    let mut cfg = tiny("Toy-v0");
+    cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+    cfg.invdyn.hidden = 64;
+    cfg.batch_size = 64;
+    cfg.lr = 2e-3;
+    cfg.ema_every = 1;
+    cfg.ema_start = usize::MAX;
+    let meta = D3dModel::fit_meta(&ds, &cfg);
+    let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
+    let data = TrainData::new(&ds, &cfg, &model.meta.normalizer, Device::Cpu).expect("data");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    tch::manual_seed(0);
+    for _ in 0..1500 {
+        let b = data.sample(&mut rng, cfg.batch_size, cfg.history);
+        model.train_step(&b).expect("step");
+    }
+    // held-out transitions of the same system, through the planner (raw states in, actions out)
+    let (test, _, _) = linear_dataset(4, 99);
+    let mut planner = DiffusionPlanner::new(model);
+    let pairs: Vec<(Vec<f64>, Vec<f64>)> = (0..test.len())
+        .filter(|i| i % 50 != 49)
+        .map(|i| {
+            let f = |r: &[f32]| r.iter().map(|x| f64::from(*x)).collect::<Vec<f64>>();
+            (f(test.observation(i)), f(test.observation(i + 1)))
+        })
+        .collect();
+    let acts = planner.inverse(&pairs).expect("inverse");
+    let mut se = 0.0;
+    let mut n = 0;
+    for (k, i) in (0..test.len()).filter(|i| i % 50 != 49).enumerate() {
+        for (p, t) in acts[k].iter().zip(test.action(i)) {
+            se += f64::from(p - t).powi(2);
+            n += 1;
+        }
+    }
+    let mse = se / f64::from(n);
+    eprintln!("inverse dynamics MSE {mse:.5}");
+    // the actions have variance 1/3; the bound is 3% of it
+    assert!(mse < 0.01, "inverse dynamics MSE {mse}");
+}
+
+#[test]
+fn config_errors_name_the_problem() {
+    let mut c = tiny("Hopper-v4");
+    c.target_return = 2.0;
+    let e = c.validate().expect_err("target 2.0");
+    assert!(e.to_string().contains("target return"), "{e}");
+    let mut c = tiny("Hopper-v4");
+    c.history = c.horizon;
+    let e = c.validate().expect_err("H ≤ C");
+    assert!(
+        e.to_string().contains("horizon shorter than the history"),
+        "{e}"
+    );
+    let mut c = tiny("Hopper-v4");
+    c.horizon = 10;
+    c.history = 2;
+    c.unet.dim_mults = vec![1, 2, 4];
+    assert!(c.validate().is_err(), "10 is not a multiple of 4");
+    let model = D3dModel::new(&tiny("Toy-v0"), identity_meta(3, 1), Device::Cpu).expect("model");
+    assert!(DiffusionPlanner::new(model)
+        .with_target_return(-0.1)
+        .is_err());
+}
+
+#[test]
+fn planner_keeps_the_history_and_save_load_round_trips() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(4, 3);
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut cfg = tiny("Toy-v0");
+    cfg.train_steps = 10;
+    let model = train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {}).expect("train");
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "model.safetensors",
+        "model.json",
+        "state.json",
+    ] {
+        assert!(dir.path().join(f).is_file(), "{f}");
+    }
+    let loaded = D3dModel::load(dir.path(), Device::Cpu, false).expect("load");
+    assert_eq!(loaded.step(), 10);
+    assert_eq!(loaded.meta, model.meta);
+    let mut p = DiffusionPlanner::new(loaded);
+    let hist = vec![
+        vec![vec![0.1, 0.2, 0.3]],
+        vec![vec![0.0, -0.5, 0.2], vec![0.3, 0.1, -0.2]],
+    ];
+    let plans = p.plan(&hist).expect("plan");
+    assert_eq!(plans.len(), 2);
+    for (pl, hs) in plans.iter().zip(&hist) {
+        assert_eq!(pl.len(), cfg.horizon);
+        assert_eq!(&pl[..hs.len()], &hs[..]);
+        assert!(pl.iter().flatten().all(|x| x.is_finite()));
+    }
+    assert!(p.plan(&[vec![vec![0.0; 3]; 3]]).is_err(), "longer than C");
+    let acts = p.inverse(&[(vec![0.0; 3], vec![0.1; 3])]).expect("inverse");
+    assert_eq!(acts[0].len(), 2);
+
+    // a corrupt checkpoint is an error naming the file
+    std::fs::write(dir.path().join("model.safetensors"), b"not a checkpoint").expect("write");
+    let e = D3dModel::load(dir.path(), Device::Cpu, false)
+        .err()
+        .expect("corrupt");
+    assert!(e.to_string().contains("model.safetensors"), "{e}");
+}
+
+#[test]
+fn resumed_training_equals_the_uninterrupted_run() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(4, 5);
+    let mut cfg = tiny("Toy-v0");
+    cfg.train_steps = 30;
+    let full = tempfile::tempdir().expect("tmp");
+    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {}).expect("full");
+    let part = tempfile::tempdir().expect("tmp");
+    let mut first = cfg.clone();
+    first.train_steps = 20;
+    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).expect("first");
+    // a second start without resume is refused
+    assert!(train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).is_err());
+    let mut steps = Vec::new();
+    train_d3d(&cfg, &ds, part.path(), true, Device::Cpu, &mut |p| {
+        steps.push(p.step)
+    })
+    .expect("resume");
+    assert_eq!(steps, (21..=30).collect::<Vec<_>>());
+    let read = |d: &std::path::Path| {
+        let mut v = Tensor::read_safetensors(d.join("model.safetensors")).expect("read");
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let (a, b) = (read(full.path()), read(part.path()));
+    assert_eq!(a.len(), b.len());
+    for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(ta.equal(tb), "{na} differs after resume");
+    }
+    // a run of another seed is refused on resume
+    let mut other = cfg.clone();
+    other.seed = 7;
+    assert!(train_d3d(&other, &ds, part.path(), true, Device::Cpu, &mut |_| {}).is_err());
+}
+
+#[test]
+#[ignore = "benchmark: run in release with --ignored --nocapture"]
+fn bench_cpu_preset() {
+    let threads: i32 = std::env::var("D3D_BENCH_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    tch::set_num_threads(threads);
+    let mut cfg = Preset::Cpu.config("Hopper-v4");
+    // D3D_BENCH_DDIM=steps and D3D_BENCH_MULTS=1,2 try other sizes
+    if let Some(k) = std::env::var("D3D_BENCH_DDIM")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        cfg.sampler.sampler = Sampler::Ddim { steps: k, eta: 0.0 };
+    }
+    if let Ok(m) = std::env::var("D3D_BENCH_MULTS") {
+        cfg.unet.dim_mults = m.split(',').filter_map(|x| x.parse().ok()).collect();
+    }
+    let mut model = D3dModel::new(&cfg, identity_meta(11, 3), Device::Cpu).expect("model");
+    let (h, c, b) = (
+        cfg.horizon as i64,
+        cfg.history as i64,
+        cfg.batch_size as i64,
+    );
+    let batch = SequenceBatch {
+        states: Tensor::randn([b, h, 11], (Kind::Float, Device::Cpu)).clamp(-1.0, 1.0),
+        returns: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
+        history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, Device::Cpu)),
+        s: Tensor::randn([b, 11], (Kind::Float, Device::Cpu)),
+        s_next: Tensor::randn([b, 11], (Kind::Float, Device::Cpu)),
+        a: Tensor::randn([b, 3], (Kind::Float, Device::Cpu)),
+    };
+    for _ in 0..5 {
+        model.train_step(&batch).expect("step");
+    }
+    let n = 50;
+    let t0 = Instant::now();
+    for _ in 0..n {
+        model.train_step(&batch).expect("step");
+    }
+    let train_ms = t0.elapsed().as_secs_f64() * 1e3 / f64::from(n);
+    let mut p = DiffusionPlanner::new(model);
+    let hist = vec![vec![vec![0.1; 11]; cfg.history]];
+    for _ in 0..5 {
+        p.plan(&hist).expect("plan");
+    }
+    let t0 = Instant::now();
+    for _ in 0..n {
+        p.plan(&hist).expect("plan");
+        p.inverse(&[(vec![0.1; 11], vec![0.2; 11])]).expect("inv");
+    }
+    let decide_ms = t0.elapsed().as_secs_f64() * 1e3 / f64::from(n);
+    let hist10 = vec![vec![vec![0.1; 11]; cfg.history]; 10];
+    let t0 = Instant::now();
+    for _ in 0..10 {
+        p.plan(&hist10).expect("plan");
+    }
+    let decide10_ms = t0.elapsed().as_secs_f64() * 1e3 / 10.0;
+    println!(
+        "cpu preset (mults {:?}), {threads} threads: train step {train_ms:.2} ms (batch {b}), one decision \
+         {decide_ms:.2} ms (CFG pair, {:?}), 10 envs batched {decide10_ms:.2} ms",
+        cfg.unet.dim_mults,
+        cfg.sampler.sampler
+    );
+}
