@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Picks the shipped TD3 policies of a finished `d3d train-online td3` run and evaluates them:
-#   expert = the checkpoint with the best evaluated return;
-#   medium = the checkpoint whose evaluated return is nearest 1/3 of the expert's within
-#            30-50% of it (D4RL's medium: a policy stopped at about 1/3 of expert performance).
-# Then copies them to policies/ENV/{expert,medium}.{safetensors,json} and re-evaluates each with
-# `d3d eval` (no drops, 10 episodes, seed 0) into docs/policies/ENV-LEVEL.json.
+# Picks the shipped TD3 policies of a `d3d train-online td3` run and evaluates them:
+#   expert = the checkpoint with the best return in the run's own evaluations (episode seeds
+#            1,000,000+, during training);
+#   medium = among the earlier checkpoints, the one whose return under `d3d eval` (no drops,
+#            10 episodes, seed 0) is nearest 1/3 of the expert's, within 30-50% of it (D4RL's
+#            medium: a policy stopped at about 1/3 of expert performance).
+# Copies them to policies/ENV/{expert,medium}.{safetensors,json} and writes their `d3d eval`
+# results to docs/policies/ENV-LEVEL.json (the numbers docs/datasets.md reports).
 #
 #   scripts/ship_policies.sh ENV RUN_DIR
 set -euo pipefail
@@ -13,26 +15,39 @@ env=$1
 run=$2
 D3D=./target/release/d3d
 mkdir -p "policies/$env" docs/policies
-python3 - "$run" "$env" <<'PY'
-import json, shutil, sys
-run, env = sys.argv[1], sys.argv[2]
+python3 - "$run" "$env" "$D3D" <<'PY'
+import json, shutil, subprocess, sys, tempfile
+run, env, d3d = sys.argv[1:4]
 ck = [json.loads(l) for l in open(f"{run}/checkpoints.jsonl") if l.strip()]
+
+def evaluate(c):
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        subprocess.run([d3d, "eval", "--env", env, "--policy", f"{run}/{c['file']}", "--drop-rates", "0",
+                        "--episodes", "10", "--seed", "0", "--json", f.name], check=True, capture_output=True)
+        return json.load(open(f.name))["results"][0]["return_mean"]
+
 best = max(ck, key=lambda c: c["eval_return_mean"])
-target = best["eval_return_mean"] / 3
-band = [c for c in ck if 0.3 * best["eval_return_mean"] <= c["eval_return_mean"] <= 0.5 * best["eval_return_mean"]]
-if not band:
-    sys.exit(f"no checkpoint of {run} lies within 30-50% of the expert's {best['eval_return_mean']:.0f}")
-medium = min(band, key=lambda c: abs(c["eval_return_mean"] - target))
+expert_ret = evaluate(best)
+cands = []
+for c in ck:
+    if c["step"] < best["step"] and 0.2 * expert_ret <= c["eval_return_mean"] <= 0.6 * expert_ret:
+        r = evaluate(c)
+        if 0.3 * expert_ret <= r <= 0.5 * expert_ret:
+            cands.append((abs(r - expert_ret / 3), c, r))
+if not cands:
+    sys.exit(f"no earlier checkpoint of {run} lies within 30-50% of the expert's {expert_ret:.0f}")
+_, medium, medium_ret = min(cands, key=lambda x: x[0])
 cmd = json.load(open(f"{run}/{best['file'].replace('.safetensors', '.json')}"))["command"]
-for level, c in (("expert", best), ("medium", medium)):
+for level, c, r in (("expert", best, expert_ret), ("medium", medium, medium_ret)):
     src = f"{run}/{c['file']}"
     shutil.copyfile(src, f"policies/{env}/{level}.safetensors")
     meta = json.load(open(src.replace(".safetensors", ".json")))
     meta["command"] = cmd
-    meta["selected"] = (f"{level}: checkpoint at step {c['step']} of the run, evaluated return "
-                        f"{c['eval_return_mean']:.1f} (10 episodes during training)")
+    meta["selected"] = (f"{level}: the step-{c['step']} checkpoint of that run; return "
+                        f"{c['eval_return_mean']:.1f} in training-time evaluation, {r:.1f} under "
+                        f"`d3d eval --drop-rates 0 --episodes 10 --seed 0`")
     json.dump(meta, open(f"policies/{env}/{level}.json", "w"), indent=2)
-    print(f"{env} {level}: step {c['step']}, training-time eval {c['eval_return_mean']:.1f}")
+    print(f"{env} {level}: step {c['step']}, training eval {c['eval_return_mean']:.1f}, d3d eval {r:.1f}")
 PY
 for level in expert medium; do
     $D3D eval --env "$env" --policy "$level" --drop-rates 0 --episodes 10 --seed 0 \
