@@ -20,6 +20,10 @@ use rayon::prelude::*;
 pub enum BenchCommand {
     /// Env steps/s of a task on each thread count.
     Env(EnvBenchArgs),
+    /// D3D: parameters, train step ms (batch 32) for the paper and cpu presets, one-decision
+    /// latency per sampler (cpu preset, the CFG pair in one batch), 10 envs batched vs one after
+    /// another. `--json` prints one object.
+    D3d(D3dBenchArgs),
     /// Milliseconds per TD3 update (batch 256, 256-256 nets) on each libtorch thread count;
     /// `bench/torch_td3_step.py` times PyTorch on the same network.
     Td3(Td3BenchArgs),
@@ -147,6 +151,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env_bench(a),
         BenchCommand::Td3(a) => td3_bench(a),
+        BenchCommand::D3d(a) => d3d_bench(a),
     }
 }
 
@@ -259,6 +264,169 @@ fn env_bench(args: &EnvBenchArgs) -> Result<()> {
             r.seconds,
             r.steps_per_sec
         );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct D3dBenchArgs {
+    /// Gymnasium ID whose dims the networks take.
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Timed repetitions of each measurement (after warm-up).
+    #[arg(long, default_value_t = 10)]
+    iters: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A model of `preset` at the env's dims, with an identity normalizer (timing only).
+fn bench_model(
+    preset: d3d_nn::d3d::Preset,
+    env: &str,
+    obs: usize,
+    act: usize,
+) -> Result<d3d_nn::d3d::D3dModel> {
+    use d3d_core::sequence::Normalizer;
+    let cfg = preset.config(env);
+    let meta = d3d_nn::d3d::ModelMeta {
+        env: env.into(),
+        obs_dim: obs,
+        act_dim: act,
+        normalizer: Normalizer::Gaussian {
+            mean: vec![0.0; obs],
+            std: vec![1.0; obs],
+        },
+        return_scale: 1.0,
+        step: 0,
+    };
+    Ok(d3d_nn::d3d::D3dModel::new(&cfg, meta, tch::Device::Cpu)?)
+}
+
+/// Mean milliseconds of `iters` calls of `f` after 2 warm-up calls.
+fn time_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    for _ in 0..2 {
+        f()?;
+    }
+    let start = Instant::now();
+    for _ in 0..iters {
+        f()?;
+    }
+    Ok(start.elapsed().as_secs_f64() * 1e3 / iters as f64)
+}
+
+fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
+    use d3d_core::planning::Planner;
+    use d3d_nn::d3d::{DiffusionPlanner, Preset, SequenceBatch};
+    use d3d_nn::diffusion::Sampler;
+    use tch::{Device, Kind, Tensor};
+    anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
+    d3d_nn::set_threads(args.threads);
+    let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
+        .context("--env")?
+        .spec()
+        .clone();
+    let (obs, act) = (spec.obs_dim, spec.act_dim);
+    let mut params = serde_json::Map::new();
+    let mut horizon = serde_json::Map::new();
+    let mut train = serde_json::Map::new();
+    for (name, preset) in [("paper", Preset::Paper), ("cpu", Preset::Cpu)] {
+        let mut model = bench_model(preset, &args.env, obs, act)?;
+        let (u, i) = model.param_counts();
+        params.insert(
+            name.into(),
+            serde_json::json!({ "unet": u, "inverse": i, "total": u + i }),
+        );
+        let cfg = model.cfg.clone();
+        horizon.insert(name.into(), cfg.horizon.into());
+        let (h, c, b) = (
+            cfg.horizon as i64,
+            cfg.history as i64,
+            cfg.batch_size as i64,
+        );
+        let f = (Kind::Float, Device::Cpu);
+        let batch = SequenceBatch {
+            states: Tensor::randn([b, h, obs as i64], f).clamp(-1.0, 1.0),
+            returns: Tensor::rand([b, 1], f),
+            history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, Device::Cpu)),
+            s: Tensor::randn([b, obs as i64], f),
+            s_next: Tensor::randn([b, obs as i64], f),
+            a: Tensor::randn([b, act as i64], f),
+        };
+        let iters = if name == "paper" {
+            args.iters.div_ceil(5).max(1)
+        } else {
+            args.iters
+        };
+        let ms = time_ms(iters, || {
+            model.train_step(&batch)?;
+            Ok(())
+        })?;
+        train.insert(name.into(), ms.into());
+    }
+    // decisions: cpu preset, its own sampler and the full K-step DDPM
+    let mut decision = serde_json::Map::new();
+    let base = bench_model(Preset::Cpu, &args.env, obs, act)?;
+    let k = base.cfg.diffusion_steps;
+    let mut samplers = vec![(String::new(), Sampler::Ddpm)];
+    if let Sampler::Ddim { steps, eta } = base.cfg.sampler.sampler {
+        samplers.push((format!("ddim{steps}"), Sampler::Ddim { steps, eta }));
+    }
+    let c = base.cfg.history;
+    let one = vec![vec![vec![0.1; obs]; c]];
+    let ten = vec![vec![vec![0.1; obs]; c]; 10];
+    let pair = [(vec![0.1; obs], vec![0.2; obs])];
+    let pairs10 = vec![(vec![0.1; obs], vec![0.2; obs]); 10];
+    let (mut batched10, mut sequential10) = (f64::NAN, f64::NAN);
+    for (name, sampler) in samplers {
+        let mut model = bench_model(Preset::Cpu, &args.env, obs, act)?;
+        let fast = !matches!(sampler, Sampler::Ddpm);
+        model.cfg.sampler.sampler = sampler;
+        let mut p = DiffusionPlanner::new(model);
+        let iters = if fast {
+            args.iters
+        } else {
+            args.iters.div_ceil(5).max(1)
+        };
+        let ms = time_ms(iters, || {
+            p.plan(&one)?;
+            p.inverse(&pair)?;
+            Ok(())
+        })?;
+        decision.insert(if fast { name } else { format!("ddpm{k}") }, ms.into());
+        if fast {
+            batched10 = time_ms(iters, || {
+                p.plan(&ten)?;
+                p.inverse(&pairs10)?;
+                Ok(())
+            })?;
+            sequential10 = time_ms(iters, || {
+                for _ in 0..10 {
+                    p.plan(&one)?;
+                    p.inverse(&pair)?;
+                }
+                Ok(())
+            })?;
+        }
+    }
+    let body = serde_json::json!({
+        "env": args.env,
+        "threads": args.threads,
+        "params": params,
+        "horizon": horizon,
+        "train_step_ms": train,
+        "decision_ms": decision,
+        "batched10_decision_ms": batched10,
+        "sequential10_decision_ms": sequential10,
+    });
+    if args.json {
+        println!("{body}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&body)?);
     }
     Ok(())
 }

@@ -556,6 +556,21 @@ impl D3dModel {
         })
     }
 
+    /// Trainable parameters: (U-Net, inverse dynamics).
+    pub fn param_counts(&self) -> (usize, usize) {
+        let mut unet = 0;
+        let mut inv = 0;
+        for (name, t) in self.vs.variables() {
+            let n = t.numel();
+            if name.starts_with("unet.") {
+                unet += n;
+            } else {
+                inv += n;
+            }
+        }
+        (unet, inv)
+    }
+
     /// The normalizer and return scale of `ds` under `cfg` (the model's [`ModelMeta`]).
     pub fn fit_meta(ds: &Dataset, cfg: &D3dConfig) -> ModelMeta {
         let seq = SequenceData::new(ds, 1, &cfg.returns);
