@@ -23,6 +23,7 @@ import struct
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 
 # ----------------------------------------------------------------------------------- helpers.py
@@ -286,9 +287,41 @@ def build(args):
                         returns_condition=not args.no_returns, kernel_size=args.kernel)
 
 
+def train_bench(model, args):
+    """Milliseconds per D3D train step on the same networks as `d3d bench d3d`: ε-MSE of the
+    U-Net (returns-conditioned, condition dropout) + the inverse-dynamics MSE, Adam 2e-4."""
+    import time
+    obs, b, h = args.transition_dim, args.batch, args.horizon
+    hid = args.inv_hidden
+    inv = nn.Sequential(nn.Linear(2 * obs, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU(),
+                        nn.Linear(hid, args.act_dim))
+    opt = torch.optim.Adam(list(model.parameters()) + list(inv.parameters()), lr=2e-4)
+    x = torch.randn(b, h, obs).clamp(-1, 1)
+    r = torch.rand(b, 1)
+    s, s2, a = torch.randn(b, obs), torch.randn(b, obs), torch.randn(b, args.act_dim)
+
+    def step():
+        t = torch.randint(0, 100, (b,))
+        noise = torch.randn_like(x)
+        eps = model(x + noise, None, t, r, use_dropout=True)
+        loss = 0.5 * (F.mse_loss(eps, noise) + F.mse_loss(inv(torch.cat([s, s2], 1)), a))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for _ in range(2):
+        step()
+    t0 = time.perf_counter()
+    for _ in range(args.iters):
+        step()
+    ms = (time.perf_counter() - t0) / args.iters * 1e3
+    print(json.dumps({"torch": torch.__version__, "threads": args.threads, "horizon": h, "dim": args.dim,
+                      "dim_mults": args.dim_mults, "batch": b, "train_step_ms": ms}))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("cmd", choices=["count", "forward"])
+    ap.add_argument("cmd", choices=["count", "forward", "train-bench"])
     ap.add_argument("--transition-dim", type=int, default=11)
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--dim-mults", default="1,4,8")
@@ -297,11 +330,20 @@ def main():
     ap.add_argument("--weights")
     ap.add_argument("--inputs")
     ap.add_argument("--out")
+    ap.add_argument("--horizon", type=int, default=100)
+    ap.add_argument("--act-dim", type=int, default=3)
+    ap.add_argument("--inv-hidden", type=int, default=1024)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--iters", type=int, default=5)
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     model = build(args)
     if args.cmd == "count":
         print("params", sum(p.numel() for p in model.parameters()))
+        return
+    if args.cmd == "train-bench":
+        train_bench(model, args)
         return
     ours = read_safetensors(args.weights)
     mapped = {dd_name(k): v for k, v in ours.items()}
