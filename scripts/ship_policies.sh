@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Picks the shipped TD3 policies of a `d3d train-online td3` run and evaluates them:
 #   expert = the checkpoint with the best return in the run's own evaluations (episode seeds
-#            1,000,000+, during training);
-#   medium = among the earlier checkpoints, the one whose return under `d3d eval` (no drops,
-#            10 episodes, seed 0) is nearest 1/3 of the expert's, within 30-50% of it (D4RL's
-#            medium: a policy stopped at about 1/3 of expert performance).
+#            1,000,000+, during training) among those that have a medium partner:
+#   medium = an earlier checkpoint whose return under `d3d eval` (no drops, 10 episodes,
+#            seed 0) is within 30-50% of the expert's, nearest 1/3 of it (D4RL's medium: a
+#            policy stopped at about 1/3 of expert performance).
 # Copies them to policies/ENV/{expert,medium}.{safetensors,json} and writes their `d3d eval`
 # results to docs/policies/ENV-LEVEL.json (the numbers docs/datasets.md reports).
 #
@@ -26,17 +26,31 @@ def evaluate(c):
                         "--episodes", "10", "--seed", "0", "--json", f.name], check=True, capture_output=True)
         return json.load(open(f.name))["results"][0]["return_mean"]
 
-best = max(ck, key=lambda c: c["eval_return_mean"])
-expert_ret = evaluate(best)
-cands = []
-for c in ck:
-    if c["step"] < best["step"] and 0.2 * expert_ret <= c["eval_return_mean"] <= 0.6 * expert_ret:
-        r = evaluate(c)
-        if 0.3 * expert_ret <= r <= 0.5 * expert_ret:
-            cands.append((abs(r - expert_ret / 3), c, r))
-if not cands:
-    sys.exit(f"no earlier checkpoint of {run} lies within 30-50% of the expert's {expert_ret:.0f}")
-_, medium, medium_ret = min(cands, key=lambda x: x[0])
+# the best checkpoint (by its training-time evaluation) that has a medium partner: an earlier
+# checkpoint whose `d3d eval` return is within 30-50% of the expert's, nearest 1/3 of it
+cache = {}
+def ev(c):
+    if c["step"] not in cache:
+        cache[c["step"]] = evaluate(c)
+    return cache[c["step"]]
+
+choice = None
+for best in sorted(ck, key=lambda c: -c["eval_return_mean"]):
+    expert_ret = ev(best)
+    cands = []
+    for c in ck:
+        if c["step"] < best["step"] and 0.2 * expert_ret <= c["eval_return_mean"] <= 0.6 * expert_ret:
+            r = ev(c)
+            if 0.3 * expert_ret <= r <= 0.5 * expert_ret:
+                cands.append((abs(r - expert_ret / 3), c, r))
+    if cands:
+        _, medium, medium_ret = min(cands, key=lambda x: x[0])
+        choice = (best, expert_ret, medium, medium_ret)
+        break
+    print(f"step {best['step']} ({expert_ret:.0f}) has no checkpoint within 30-50% of it", file=sys.stderr)
+if choice is None:
+    sys.exit(f"no expert/medium pair in {run}")
+best, expert_ret, medium, medium_ret = choice
 cmd = json.load(open(f"{run}/{best['file'].replace('.safetensors', '.json')}"))["command"]
 for level, c, r in (("expert", best, expert_ret), ("medium", medium, medium_ret)):
     src = f"{run}/{c['file']}"
