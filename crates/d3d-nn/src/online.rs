@@ -148,11 +148,7 @@ impl Agent for Greedy<'_> {
         _: &[f64],
         _: &[bool],
     ) -> Result<Vec<Vec<f32>>, EnvError> {
-        let zero = vec![0.0; self.0.obs_dim];
-        let batch: Vec<Vec<f64>> = obs
-            .iter()
-            .map(|o| o.clone().unwrap_or_else(|| zero.clone()))
-            .collect();
+        let batch = crate::policy::zero_filled(obs, self.0.obs_dim);
         self.0
             .act(&batch)
             .map_err(|e| EnvError::Invalid(format!("policy: {e}")))

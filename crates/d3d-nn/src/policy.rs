@@ -70,6 +70,14 @@ pub fn actor_forward(
     Ok(v.chunks(act_dim.max(1)).map(<[f32]>::to_vec).collect())
 }
 
+/// The batch a deterministic actor sees: inactive or dropped envs get a zero observation (their
+/// action is ignored, or the caller wrapped the policy in [`d3d_core::HoldLast`]).
+pub fn zero_filled(obs: &[Option<Vec<f64>>], obs_dim: usize) -> Vec<Vec<f64>> {
+    obs.iter()
+        .map(|o| o.clone().unwrap_or_else(|| vec![0.0; obs_dim]))
+        .collect()
+}
+
 /// A loaded, frozen actor.
 pub struct ActorPolicy {
     pub meta: PolicyMeta,
@@ -124,13 +132,7 @@ impl Agent for ActorPolicy {
         _reward: &[f64],
         _active: &[bool],
     ) -> Result<Vec<Vec<f32>>, EnvError> {
-        // Inactive or dropped envs get a zero observation (their action is ignored, or the
-        // caller wrapped this policy in HoldLast).
-        let zero = vec![0.0; self.meta.obs_dim];
-        let batch: Vec<Vec<f64>> = obs
-            .iter()
-            .map(|o| o.clone().unwrap_or_else(|| zero.clone()))
-            .collect();
+        let batch = zero_filled(obs, self.meta.obs_dim);
         self.act_batch(&batch)
             .map_err(|e| EnvError::Invalid(format!("policy: {e}")))
     }
