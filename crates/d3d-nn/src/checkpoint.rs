@@ -19,6 +19,12 @@ pub fn save(path: &Path, stores: &[(&str, &VarStore)]) -> Result<(), NnError> {
             named.push((format!("{prefix}.{name}"), t.to_device(tch::Device::Cpu)));
         }
     }
+    write_tensors(path, &named)
+}
+
+/// Writes named tensors to `path` as safetensors, atomically (temp file in the same folder,
+/// then rename).
+pub fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), NnError> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -28,7 +34,7 @@ pub fn save(path: &Path, stores: &[(&str, &VarStore)]) -> Result<(), NnError> {
         .suffix(".safetensors")
         .tempfile_in(dir)
         .map_err(|e| NnError::file(dir, e))?;
-    Tensor::write_safetensors(&named, tmp.path()).map_err(|e| NnError::file(path, e))?;
+    Tensor::write_safetensors(named, tmp.path()).map_err(|e| NnError::file(path, e))?;
     tmp.persist(path).map_err(|e| NnError::file(path, e))?;
     Ok(())
 }

@@ -685,14 +685,7 @@ impl D3dModel {
             &dir.join(MODEL_FILE),
             &[("model", &self.vs), ("ema", &self.ema_vs)],
         )?;
-        let optim = dir.join(OPTIM_FILE);
-        let tmp = tempfile::Builder::new()
-            .suffix(".safetensors")
-            .tempfile_in(dir)
-            .map_err(|e| NnError::file(dir, e))?;
-        Tensor::write_safetensors(&self.opt.named(), tmp.path())
-            .map_err(|e| NnError::file(&optim, e))?;
-        tmp.persist(&optim).map_err(|e| NnError::file(&optim, e))?;
+        checkpoint::write_tensors(&dir.join(OPTIM_FILE), &self.opt.named())?;
         let meta = dir.join(META_FILE);
         let text = serde_json::to_string(&self.meta).map_err(|e| NnError::file(&meta, e))?;
         let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| NnError::file(dir, e))?;

@@ -142,14 +142,7 @@ impl ReplayBuffer {
             ),
             ("not_done".to_string(), Tensor::from_slice(&self.not_done)),
         ];
-        let dir = path.parent().unwrap_or(Path::new("."));
-        let tmp = tempfile::Builder::new()
-            .suffix(".safetensors")
-            .tempfile_in(dir)
-            .map_err(|e| NnError::file(dir, e))?;
-        Tensor::write_safetensors(&named, tmp.path()).map_err(|e| NnError::file(path, e))?;
-        tmp.persist(path).map_err(|e| NnError::file(path, e))?;
-        Ok(())
+        crate::checkpoint::write_tensors(path, &named)
     }
 
     /// Loads a buffer saved by [`ReplayBuffer::save`]; its dims must match.
