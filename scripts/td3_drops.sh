@@ -14,14 +14,7 @@ for env in "${envs[@]}"; do
     lower=$(echo "$env" | tr 'A-Z' 'a-z')
     out=docs/results/td3-$lower-drops
     $D3D eval --env "$env" --policy expert --drop-rates 0,0.2,0.4,0.6,0.8 --episodes 10 --seed 0 \
-        --json "$out.json"
-    python3 - "$out.json" <<'PY'
-import json, sys
-p = sys.argv[1]
-d = json.load(open(p))
-d["algo"], d["dataset"] = "TD3 (frozen, hold)", "expert policy"
-json.dump(d, open(p, "w"), indent=2)
-PY
+        --label "TD3 (frozen, hold)" --dataset "expert policy" --json "$out.json"
     $D3D plot "$out.json" --title "$env: frozen TD3 expert under frame drops" \
         --out "$out.png" --out "$out.svg"
 done

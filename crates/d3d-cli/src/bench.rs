@@ -282,6 +282,9 @@ pub struct D3dBenchArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// cpu, cuda, cuda:N or auto (cuda when available).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 /// A model of `preset` at the env's dims, with an identity normalizer (timing only).
@@ -290,6 +293,7 @@ fn bench_model(
     env: &str,
     obs: usize,
     act: usize,
+    device: tch::Device,
 ) -> Result<d3d_nn::d3d::D3dModel> {
     use d3d_core::sequence::Normalizer;
     let cfg = preset.config(env);
@@ -304,7 +308,7 @@ fn bench_model(
         return_scale: 1.0,
         step: 0,
     };
-    Ok(d3d_nn::d3d::D3dModel::new(&cfg, meta, tch::Device::Cpu)?)
+    Ok(d3d_nn::d3d::D3dModel::new(&cfg, meta, device)?)
 }
 
 /// Mean milliseconds of `iters` calls of `f` after 2 warm-up calls.
@@ -322,10 +326,11 @@ fn time_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     use d3d_core::planning::Planner;
     use d3d_nn::d3d::{DiffusionPlanner, Preset, SequenceBatch};
-    use d3d_nn::diffusion::Sampler;
-    use tch::{Device, Kind, Tensor};
+    use d3d_nn::diffusion::{Sampler, WarmStartConfig};
+    use tch::{Kind, Tensor};
     anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
     d3d_nn::set_threads(args.threads);
+    let dev = crate::train_online::parse_device(&args.device)?;
     let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
         .context("--env")?
         .spec()
@@ -335,7 +340,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     let mut horizon = serde_json::Map::new();
     let mut train = serde_json::Map::new();
     for (name, preset) in [("paper", Preset::Paper), ("cpu", Preset::Cpu)] {
-        let mut model = bench_model(preset, &args.env, obs, act)?;
+        let mut model = bench_model(preset, &args.env, obs, act, dev)?;
         let (u, i) = model.param_counts();
         params.insert(
             name.into(),
@@ -348,11 +353,11 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
             cfg.history as i64,
             cfg.batch_size as i64,
         );
-        let f = (Kind::Float, Device::Cpu);
+        let f = (Kind::Float, dev);
         let batch = SequenceBatch {
             states: Tensor::randn([b, h, obs as i64], f).clamp(-1.0, 1.0),
             returns: Tensor::rand([b, 1], f),
-            history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, Device::Cpu)),
+            history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, dev)),
             s: Tensor::randn([b, obs as i64], f),
             s_next: Tensor::randn([b, obs as i64], f),
             a: Tensor::randn([b, act as i64], f),
@@ -368,45 +373,59 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
         })?;
         train.insert(name.into(), ms.into());
     }
-    // decisions: cpu preset, its own sampler and the full K-step DDPM
+    // decisions: cpu preset, the full K-step DDPM, its own DDIM, and warm starts from the
+    // previous plan (DD App. E: DDPM from k0 = 19, 20 steps; DDIM 3 steps from K/2)
     let mut decision = serde_json::Map::new();
-    let base = bench_model(Preset::Cpu, &args.env, obs, act)?;
+    let base = bench_model(Preset::Cpu, &args.env, obs, act, dev)?;
     let k = base.cfg.diffusion_steps;
-    let mut samplers = vec![(String::new(), Sampler::Ddpm)];
-    if let Sampler::Ddim { steps, eta } = base.cfg.sampler.sampler {
-        samplers.push((format!("ddim{steps}"), Sampler::Ddim { steps, eta }));
+    let own = base.cfg.sampler.sampler.clone();
+    let mut samplers = vec![(format!("ddpm{k}"), Sampler::Ddpm, None)];
+    if let Sampler::Ddim { steps, eta } = own {
+        samplers.push((format!("ddim{steps}"), Sampler::Ddim { steps, eta }, None));
     }
-    let c = base.cfg.history;
+    let warm_ddpm = WarmStartConfig { k0: 19, steps: 20 };
+    samplers.push((format!("ddpm{k}_warm20"), Sampler::Ddpm, Some(warm_ddpm)));
+    let warm_ddim = WarmStartConfig {
+        k0: k / 2 - 1,
+        steps: 3,
+    };
+    let ddim3 = Sampler::Ddim { steps: 3, eta: 0.0 };
+    samplers.push((format!("ddim3_warm{}", k / 2), ddim3, Some(warm_ddim)));
+    let (h, c) = (base.cfg.horizon, base.cfg.history);
     let one = vec![vec![vec![0.1; obs]; c]];
     let ten = vec![vec![vec![0.1; obs]; c]; 10];
+    let hint1 = vec![Some(vec![vec![0.1; obs]; h])];
+    let hint10 = vec![Some(vec![vec![0.1; obs]; h]); 10];
     let pair = [(vec![0.1; obs], vec![0.2; obs])];
     let pairs10 = vec![(vec![0.1; obs], vec![0.2; obs]); 10];
     let (mut batched10, mut sequential10) = (f64::NAN, f64::NAN);
-    for (name, sampler) in samplers {
-        let mut model = bench_model(Preset::Cpu, &args.env, obs, act)?;
-        let fast = !matches!(sampler, Sampler::Ddpm);
+    for (name, sampler, warm) in samplers {
+        let mut model = bench_model(Preset::Cpu, &args.env, obs, act, dev)?;
+        let slow = matches!(sampler, Sampler::Ddpm) && warm.is_none();
+        let is_own = sampler == own && warm.is_none();
         model.cfg.sampler.sampler = sampler;
+        model.cfg.sampler.warm_start = warm;
         let mut p = DiffusionPlanner::new(model);
-        let iters = if fast {
-            args.iters
-        } else {
+        let iters = if slow {
             args.iters.div_ceil(5).max(1)
+        } else {
+            args.iters
         };
         let ms = time_ms(iters, || {
-            p.plan(&one)?;
+            p.plan_warm(&one, &hint1)?;
             p.inverse(&pair)?;
             Ok(())
         })?;
-        decision.insert(if fast { name } else { format!("ddpm{k}") }, ms.into());
-        if fast {
+        decision.insert(name, ms.into());
+        if is_own {
             batched10 = time_ms(iters, || {
-                p.plan(&ten)?;
+                p.plan_warm(&ten, &hint10)?;
                 p.inverse(&pairs10)?;
                 Ok(())
             })?;
             sequential10 = time_ms(iters, || {
                 for _ in 0..10 {
-                    p.plan(&one)?;
+                    p.plan_warm(&one, &hint1)?;
                     p.inverse(&pair)?;
                 }
                 Ok(())
@@ -415,6 +434,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     }
     let body = serde_json::json!({
         "env": args.env,
+        "device": format!("{dev:?}").to_lowercase(),
         "threads": args.threads,
         "params": params,
         "horizon": horizon,

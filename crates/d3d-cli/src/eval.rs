@@ -17,6 +17,7 @@ use d3d_core::{
 };
 use d3d_mujoco::{EnvOptions, MujocoTask};
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
+use d3d_nn::diffusion::{Sampler, WarmStartConfig};
 use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -172,6 +173,12 @@ pub struct EvalArgs {
     /// Write the results (per rate: episodes and summary) as JSON to this file.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// The method's name in the JSON and in `d3d plot` legends (default: the algorithm).
+    #[arg(long)]
+    label: Option<String>,
+    /// The dataset's name in the JSON, for `d3d plot` titles (e.g. medium-expert).
+    #[arg(long)]
+    dataset: Option<String>,
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -190,9 +197,31 @@ pub struct EvalArgs {
     /// config: 0.9).
     #[arg(long)]
     target_return: Option<f64>,
+    /// D3D with --run: the sampler, `ddpm` (all K steps), `ddim:STEPS` or `ddim:STEPS:ETA`
+    /// (the run's config by default).
+    #[arg(long)]
+    sampler: Option<Sampler>,
+    /// D3D with --run: warm-start every plan after an episode's first from the previous one
+    /// (Decision Diffuser App. E): `K0:STEPS` noises it to diffusion index K0 and denoises in
+    /// STEPS (DDPM: K0 + 1) steps; `off` plans from noise (the run's config by default).
+    #[arg(long, value_parser = parse_warm_start)]
+    warm_start: Option<WarmStartArg>,
     /// libtorch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: usize,
+}
+
+/// `--warm-start`: a setting or `off`.
+#[derive(Clone, Copy, Debug)]
+pub struct WarmStartArg(Option<WarmStartConfig>);
+
+fn parse_warm_start(text: &str) -> Result<WarmStartArg, String> {
+    if text == "off" {
+        return Ok(WarmStartArg(None));
+    }
+    text.parse()
+        .map(|w| WarmStartArg(Some(w)))
+        .map_err(|e| format!("{e} or off"))
 }
 
 /// The episodes' envs of one drop setting.
@@ -281,6 +310,15 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
         spec.obs_dim,
         spec.act_dim
     );
+    let mut model = model;
+    if let Some(s) = &args.sampler {
+        model.cfg.sampler.sampler = s.clone();
+    }
+    if let Some(WarmStartArg(w)) = args.warm_start {
+        model.cfg.sampler.warm_start = w;
+    }
+    model.cfg.validate().context("--sampler/--warm-start")?;
+    let sampler = model.cfg.sampler.clone();
     let mut planner = DiffusionPlanner::new(model);
     if let Some(r) = args.target_return {
         planner = planner.with_target_return(r).context("--target-return")?;
@@ -306,10 +344,14 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
         }
     }
     bar.finish_and_clear();
+    let warm = sampler
+        .warm_start
+        .map_or("off".into(), |w| format!("{}:{}", w.k0, w.steps));
     println!(
-        "{} — D3D run {}, target return {target_return}, {} episodes per setting, drop model {:?}",
+        "{} — D3D run {}, target return {target_return}, sampler {} (warm start {warm}), {} episodes per setting, drop model {:?}",
         spec.id,
         dir.display(),
+        sampler.sampler,
         args.episodes,
         args.drops.drop_model
     );
@@ -318,8 +360,12 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
         let body = serde_json::json!({
             "env": spec.id,
             "algo": "d3d",
+            "label": args.label,
+            "dataset": args.dataset,
             "run": dir.display().to_string(),
             "target_return": target_return,
+            "sampler": sampler.sampler.to_string(),
+            "warm_start": sampler.warm_start,
             "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
             "seed": args.seed,
             "episodes": args.episodes,
@@ -400,6 +446,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         let body = serde_json::json!({
             "env": spec.id,
             "algo": if policy_path.is_some() { "td3" } else { "random" },
+            "label": args.label,
+            "dataset": args.dataset,
             "policy": policy_path.as_ref().map_or("random".to_string(), |p| p.display().to_string()),
             "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
             "seed": args.seed,

@@ -63,7 +63,18 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help and --version
+        Err(e) if !e.use_stderr() => {
+            let _ = e.print();
+            return ExitCode::SUCCESS;
+        }
+        Err(e) => {
+            eprintln!("d3d: {} (see --help)", clap_one_line(&e.render().to_string()));
+            return ExitCode::from(2);
+        }
+    };
     let result = match cli.command {
         Command::Envs(a) => eval::envs(&a),
         Command::Replay(a) => replay::run(&a),
@@ -82,6 +93,17 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+/// A clap error's message on one line: its first paragraph (the message and the arguments it
+/// names), without the usage and the hint below it.
+fn clap_one_line(text: &str) -> String {
+    let para: Vec<&str> = text
+        .trim()
+        .lines()
+        .take_while(|l| !l.trim().is_empty())
+        .collect();
+    para.join(" ").split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 /// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.

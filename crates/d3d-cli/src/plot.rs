@@ -79,6 +79,7 @@ fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
             .unwrap_or_else(|| "policy".into());
         let mut estimations: Vec<&str> = r.results.iter().map(|s| s.estimation.as_str()).collect();
         estimations.dedup();
+        let several = estimations.len() > 1;
         for est in estimations {
             let mut points = Vec::new();
             for s in r.results.iter().filter(|s| s.estimation == est) {
@@ -102,7 +103,7 @@ fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
                 points.push((s.drop_rate, m, if c.is_finite() { c } else { 0.0 }));
             }
             points.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let label = if est == "hold" {
+            let label = if est == "hold" && !several {
                 algo.clone()
             } else {
                 format!("{algo}-{est}")

@@ -136,6 +136,45 @@ fn collect_train_resume_eval() {
         }
     }
 
+    // warm-started DDIM from the CLI, labelled for the figure
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--drop-rates",
+        "0.5",
+        "--estimation",
+        "iterative",
+        "--episodes",
+        "2",
+        "--sampler",
+        "ddim:3",
+        "--warm-start",
+        "4:2",
+        "--label",
+        "D3D-warm",
+        "--dataset",
+        "random",
+        "--json",
+        s(&json),
+    ]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_eq!(v["sampler"], "ddim:3");
+    assert_eq!(v["warm_start"]["k0"], 4);
+    assert_eq!(v["label"], "D3D-warm");
+    assert_eq!(v["dataset"], "random");
+    let base = ["eval", "--run", s(&run), "--episodes", "1", "--drop-rates", "0"];
+    let with = |extra: &[&str]| {
+        let mut a = base.to_vec();
+        a.extend_from_slice(extra);
+        d3d(&a)
+    };
+    fails(&with(&["--sampler", "ddim"]), "--sampler");
+    fails(&with(&["--warm-start", "4"]), "--warm-start");
+    // tiny preset: K = 10
+    fails(&with(&["--warm-start", "10:2"]), "warm start k0 = 10");
+
     // bad inputs: one line, exit 2
     fails(
         &d3d(&[

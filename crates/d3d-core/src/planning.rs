@@ -10,7 +10,9 @@
 //!     (d > H − 1 − position), a new plan is generated from the old plan's last state (with the
 //!     old plan's last C states as its history) and the estimate read from it, as often as needed;
 //!   - `hold`: the last received observation (the naive reference of every baseline);
-//! - insert the (real or estimated) state into h and plan again (lines 11–12).
+//! - insert the (real or estimated) state into h and plan again (lines 11–12); the previous
+//!   plan, shifted to the new positions, goes along as a warm-start hint (Decision Diffuser
+//!   App. E), which a planner may use or ignore.
 
 use std::collections::VecDeque;
 
@@ -45,6 +47,17 @@ pub trait Planner {
     /// PREDICT for each entry: `hist[i]` holds 1..=C states ending with the current one; the
     /// returned plan has H states whose first `hist[i].len()` are `hist[i]`.
     fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError>;
+    /// PREDICT with a hint per entry: the env's previous plan (H states) shifted to this call's
+    /// positions, or None where there is none (the first plan of an episode). A planner that
+    /// warm-starts (DD App. E) starts from it; the default ignores it.
+    fn plan_warm(
+        &mut self,
+        hist: &[Vec<Vec<f64>>],
+        warm: &[Option<Vec<Vec<f64>>>],
+    ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+        let _ = warm;
+        self.plan(hist)
+    }
     /// a_t = f(s_t, s_{t+1}) for each pair.
     fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError>;
 }
@@ -64,6 +77,8 @@ struct EnvMemory {
     hist: VecDeque<Vec<f64>>,
     /// The plan made at the last step, from its current state.
     plan: Vec<Vec<f64>>,
+    /// How many history states `plan` was conditioned on (its current position + 1).
+    plan_hist: usize,
     anchor: Option<Anchor>,
     last_real: Vec<f64>,
     /// Just reset: the first `act` sees the reset observation, already planned from.
@@ -80,6 +95,17 @@ impl EnvMemory {
             self.hist.pop_front();
         }
     }
+}
+
+/// `plan` (made from `old_hist` history states) moved to the positions of a plan made from
+/// `new_hist` states, one step later: entry k of the result is the old plan's entry for the same
+/// time step, the old last state repeated past its end.
+fn shifted(plan: &[Vec<f64>], old_hist: usize, new_hist: usize) -> Vec<Vec<f64>> {
+    let off = (old_hist + 1).saturating_sub(new_hist);
+    let last = plan.len() - 1;
+    (0..plan.len())
+        .map(|k| plan[(k + off).min(last)].clone())
+        .collect()
 }
 
 /// Algorithm 1 as a batched [`Agent`].
@@ -106,21 +132,35 @@ impl<P: Planner> D3dAgent<P> {
         })
     }
 
-    /// Plans for the envs in `idx` from their histories and stores the plans.
-    fn replan(&mut self, idx: &[usize]) -> Result<(), EnvError> {
+    /// Plans for the envs in `idx` from their histories and stores the plans; with `warm`, each
+    /// env's previous plan goes along as the hint.
+    fn replan(&mut self, idx: &[usize], warm: bool) -> Result<(), EnvError> {
         if idx.is_empty() {
             return Ok(());
         }
         let hists: Vec<Vec<Vec<f64>>> = idx.iter().map(|i| self.mem[*i].hist_vec()).collect();
-        let plans = self.checked_plan(&hists)?;
+        let hints: Vec<Option<Vec<Vec<f64>>>> = idx
+            .iter()
+            .map(|i| {
+                let m = &self.mem[*i];
+                (warm && !m.plan.is_empty()).then(|| shifted(&m.plan, m.plan_hist, m.hist.len()))
+            })
+            .collect();
+        let plans = self.checked_plan(&hists, &hints)?;
         for (i, p) in idx.iter().zip(plans) {
-            self.mem[*i].plan = p;
+            let m = &mut self.mem[*i];
+            m.plan = p;
+            m.plan_hist = m.hist.len();
         }
         Ok(())
     }
 
-    fn checked_plan(&mut self, hists: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
-        let plans = self.planner.plan(hists)?;
+    fn checked_plan(
+        &mut self,
+        hists: &[Vec<Vec<f64>>],
+        hints: &[Option<Vec<Vec<f64>>>],
+    ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+        let plans = self.planner.plan_warm(hists, hints)?;
         let h = self.planner.horizon();
         if plans.len() != hists.len() || plans.iter().any(|p| p.len() != h) {
             return Err(EnvError::Invalid(
@@ -143,7 +183,7 @@ impl<P: Planner> D3dAgent<P> {
             let start = h.saturating_sub(c);
             let hist: Vec<Vec<f64>> = a.plan[start..].to_vec();
             let len = hist.len();
-            let mut plans = self.checked_plan(&[hist])?;
+            let mut plans = self.checked_plan(&[hist], &[None])?;
             a = Anchor {
                 plan: plans.remove(0),
                 pos: len - 1,
@@ -173,7 +213,7 @@ impl<P: Planner> Agent for D3dAgent<P> {
             .collect();
         self.subs = vec![None; first_obs.len()];
         let all: Vec<usize> = (0..first_obs.len()).collect();
-        self.replan(&all)?;
+        self.replan(&all, false)?;
         for m in &mut self.mem {
             let pos = m.hist.len() - 1;
             m.anchor = Some(Anchor {
@@ -232,7 +272,7 @@ impl<P: Planner> Agent for D3dAgent<P> {
             self.mem[i].push(s, c);
             to_plan.push(i);
         }
-        self.replan(&to_plan)?;
+        self.replan(&to_plan, true)?;
         for i in real {
             let m = &mut self.mem[i];
             m.anchor = Some(Anchor {
@@ -269,6 +309,7 @@ mod tests {
         c: usize,
         calls: usize,
         hists: Vec<Vec<Vec<f64>>>,
+        hints: Vec<Option<Vec<Vec<f64>>>>,
     }
 
     impl Planner for Tagged {
@@ -291,6 +332,15 @@ mod tests {
                 })
                 .collect())
         }
+        fn plan_warm(
+            &mut self,
+            hist: &[Vec<Vec<f64>>],
+            warm: &[Option<Vec<Vec<f64>>>],
+        ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+            assert_eq!(hist.len(), warm.len());
+            self.hints.extend(warm.iter().cloned());
+            self.plan(hist)
+        }
         fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError> {
             Ok(pairs
                 .iter()
@@ -311,6 +361,7 @@ mod tests {
             c: 2,
             calls: 0,
             hists: vec![],
+            hints: vec![],
         };
         let mut agent = D3dAgent::new(p, est).expect("agent");
         agent.reset(&[0], &[real(0)]).expect("reset");
@@ -358,6 +409,25 @@ mod tests {
     }
 
     #[test]
+    fn each_replan_is_hinted_with_the_previous_plan_moved_to_its_positions() {
+        let (_, p) = drive(Estimation::Iterative, &[false, false, true]);
+        // the first plan (reset) and direct regenerations have no hint
+        assert_eq!(p.hints[0], None);
+        // plan 0 from [s0] at position 0; plan 1 from [s0, s1] at position 1: same alignment
+        let plan0: Vec<Vec<f64>> = (0..5)
+            .map(|j| if j == 0 { real(0) } else { vec![0.0, j as f64] })
+            .collect();
+        assert_eq!(p.hints[1], Some(plan0));
+        // plan 1 from [s0, s1]; plan 2 from [s1, s2] (C = 2 full): one step along, last repeated
+        let h2 = vec![real(1), vec![1.0, 2.0], vec![1.0, 3.0], vec![1.0, 4.0], vec![1.0, 4.0]];
+        assert_eq!(p.hints[2], Some(h2));
+        // a dropped step is planned from the estimate, hinted the same way
+        let h3 = vec![real(2), vec![2.0, 2.0], vec![2.0, 3.0], vec![2.0, 4.0], vec![2.0, 4.0]];
+        assert_eq!(p.hints[3], Some(h3));
+        assert_eq!(p.hints.len(), 4);
+    }
+
+    #[test]
     fn hold_repeats_the_last_real_state() {
         let (subs, _) = drive(Estimation::Hold, &[false, true, true]);
         assert_eq!(subs, vec![None, Some(real(1)), Some(real(1))]);
@@ -370,6 +440,7 @@ mod tests {
             c: 4,
             calls: 0,
             hists: vec![],
+            hints: vec![],
         };
         assert!(D3dAgent::new(p, Estimation::Direct).is_err());
     }

@@ -28,7 +28,9 @@ use tch::{Device, Kind, Tensor};
 
 use crate::checkpoint;
 use crate::diffusion::Temperature;
-use crate::diffusion::{BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig};
+use crate::diffusion::{
+    BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, WarmStart,
+};
 use crate::inverse::{InvDynConfig, InverseDynamics};
 use crate::td3::soft_update;
 use crate::unet::{TemporalUnet, UnetConfig};
@@ -237,6 +239,14 @@ impl D3dConfig {
         self.sampler.validate()?;
         if self.diffusion_steps < 1 {
             return bad("diffusion steps K must be at least 1".into());
+        }
+        if let Some(w) = self.sampler.warm_start {
+            if w.k0 >= self.diffusion_steps {
+                return bad(format!(
+                    "warm start k0 = {} must be below the diffusion steps K = {}",
+                    w.k0, self.diffusion_steps
+                ));
+            }
         }
         if self.batch_size < 1 || !self.lr.is_finite() || self.lr <= 0.0 {
             return bad(format!(
@@ -638,32 +648,45 @@ impl D3dModel {
 
     /// Draws plans in the normalized space with the EMA networks, conditioned on `returns`.
     /// history: [N, C, obs] normalized (rows past each length ignored), lengths: [N] int64 in
-    /// 1..=C, returns: [N, 1] -> [N, H, obs]. `seed` seeds libtorch's generator first.
+    /// 1..=C, returns: [N, 1] -> [N, H, obs]. `seed` seeds libtorch's generator first. With
+    /// `warm` ([N, H, obs] normalized: the previous plans moved to these positions) and the
+    /// config's `sampler.warm_start`, sampling starts from `warm` noised to its k0; without
+    /// either, from noise.
     pub fn sample_normalized(
         &self,
         history: &Tensor,
         lengths: &Tensor,
         returns: &Tensor,
+        warm: Option<&Tensor>,
         seed: Option<i64>,
     ) -> Result<Tensor, NnError> {
         let n = history.size()[0];
         let h = self.cfg.horizon as i64;
         let obs = self.meta.obs_dim as i64;
         let inpaint = Inpaint::prefix(history, lengths, h)?;
+        let mut sampler = self.cfg.sampler.clone();
+        let warm_start = match (warm, self.cfg.sampler.warm_start) {
+            (Some(plan), Some(w)) => {
+                sampler.sampler = w.sampler(&sampler.sampler);
+                Some(WarmStart { plan, k0: w.k0 })
+            }
+            _ => None,
+        };
         let opts = SampleOpts {
             inpaint: Some(&inpaint),
+            warm_start,
             seed,
             ..SampleOpts::new([n, h, obs])
         };
-        tch::no_grad(|| match self.cfg.sampler.guidance {
+        tch::no_grad(|| match sampler.guidance {
             Guidance::Cfg { .. } => {
                 let eps = self.ema_unet.guided_eps(returns);
-                self.schedule.sample(&eps, &self.cfg.sampler, &opts)
+                self.schedule.sample(&eps, &sampler, &opts)
             }
             Guidance::Plain => {
                 let unet = &self.ema_unet;
                 let eps = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(returns), false, false);
-                self.schedule.sample(&eps, &self.cfg.sampler, &opts)
+                self.schedule.sample(&eps, &sampler, &opts)
             }
         })
     }
@@ -796,6 +819,16 @@ impl Planner for DiffusionPlanner {
     }
 
     fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+        self.plan_warm(hist, &vec![None; hist.len()])
+    }
+
+    /// Warm-starts (with the config's `sampler.warm_start`) when every entry has a hint; a
+    /// batch with an episode's first plan in it starts from noise.
+    fn plan_warm(
+        &mut self,
+        hist: &[Vec<Vec<f64>>],
+        warm: &[Option<Vec<Vec<f64>>>],
+    ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
         let (h, c, d) = (self.horizon(), self.history(), self.model.meta.obs_dim);
         let n = hist.len();
         if n == 0 {
@@ -821,9 +854,16 @@ impl Planner for DiffusionPlanner {
             .reshape([n as i64, c as i64, d as i64]);
         let lengths = Tensor::from_slice(&lengths).to_device(dev);
         let returns = Tensor::full([n as i64, 1], self.target_return, (Kind::Float, dev));
+        let warm = match self.model.cfg.sampler.warm_start {
+            Some(_) if warm.len() == n && warm.iter().all(|w| w.as_ref().is_some_and(|p| p.len() == h)) => {
+                let rows: Vec<&Vec<f64>> = warm.iter().flatten().flatten().collect();
+                Some(self.normalized(&rows)?.reshape([n as i64, h as i64, d as i64]))
+            }
+            _ => None,
+        };
         let x = self
             .model
-            .sample_normalized(&history, &lengths, &returns, None)
+            .sample_normalized(&history, &lengths, &returns, warm.as_ref(), None)
             .map_err(planner_err)?;
         let flat: Vec<f32> =
             Vec::<f32>::try_from(x.to_device(Device::Cpu).flatten(0, -1)).map_err(planner_err)?;

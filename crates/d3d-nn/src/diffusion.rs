@@ -396,6 +396,38 @@ pub enum Sampler {
     },
 }
 
+impl std::str::FromStr for Sampler {
+    type Err = String;
+
+    /// `ddpm`, `ddim:N` (η = 0) or `ddim:N:ETA`.
+    fn from_str(text: &str) -> Result<Self, String> {
+        let bad = || format!("expected ddpm, ddim:STEPS or ddim:STEPS:ETA, got {text:?}");
+        let mut parts = text.split(':');
+        match (parts.next(), parts.next(), parts.next(), parts.next()) {
+            (Some("ddpm"), None, None, None) => Ok(Sampler::Ddpm),
+            (Some("ddim"), Some(n), eta, None) => {
+                let steps: usize = n.parse().map_err(|_| bad())?;
+                let eta: f64 = eta.map_or(Ok(0.0), str::parse).map_err(|_| bad())?;
+                if steps < 1 || !eta.is_finite() || eta < 0.0 {
+                    return Err(bad());
+                }
+                Ok(Sampler::Ddim { steps, eta })
+            }
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl std::fmt::Display for Sampler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Sampler::Ddpm => write!(f, "ddpm"),
+            Sampler::Ddim { steps, eta } if eta == 0.0 => write!(f, "ddim:{steps}"),
+            Sampler::Ddim { steps, eta } => write!(f, "ddim:{steps}:{eta}"),
+        }
+    }
+}
+
 impl Sampler {
     /// The diffusion indices visited, descending, starting at `top` and ending at 0.
     pub fn timesteps(&self, top: usize) -> Vec<usize> {
@@ -427,6 +459,48 @@ pub struct SamplerConfig {
     pub clip_denoised: bool,
     /// DDPM (the paper, all K steps) or DDIM.
     pub sampler: Sampler,
+    /// Start each plan of an episode after the first from the previous plan (DD App. E);
+    /// None: every plan from noise.
+    pub warm_start: Option<WarmStartConfig>,
+}
+
+/// Warm-started sampling (DD App. E: 20 warm-started steps of K = 100 lose little): the
+/// previous plan, moved one step along, is noised to index `k0` and denoised from there.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WarmStartConfig {
+    /// 0-based diffusion index to noise the previous plan to (< K).
+    pub k0: usize,
+    /// Denoising steps from k0 to 0: DDIM spaces this many; DDPM takes all k0 + 1.
+    pub steps: usize,
+}
+
+impl std::str::FromStr for WarmStartConfig {
+    type Err = String;
+
+    /// `K0:STEPS`.
+    fn from_str(text: &str) -> Result<Self, String> {
+        let bad = || format!("expected K0:STEPS (e.g. 19:20), got {text:?}");
+        let (k0, steps) = text.split_once(':').ok_or_else(bad)?;
+        let k0 = k0.parse().map_err(|_| bad())?;
+        let steps: usize = steps.parse().map_err(|_| bad())?;
+        if steps < 1 {
+            return Err(bad());
+        }
+        Ok(Self { k0, steps })
+    }
+}
+
+impl WarmStartConfig {
+    /// The sampler that runs from k0: DDIM with `steps` (its η kept), DDPM as it is.
+    pub fn sampler(&self, base: &Sampler) -> Sampler {
+        match *base {
+            Sampler::Ddpm => Sampler::Ddpm,
+            Sampler::Ddim { eta, .. } => Sampler::Ddim {
+                steps: self.steps,
+                eta,
+            },
+        }
+    }
 }
 
 impl Default for SamplerConfig {
@@ -436,6 +510,7 @@ impl Default for SamplerConfig {
             temperature: Temperature::PaperVariance { alpha: 0.5 },
             clip_denoised: true,
             sampler: Sampler::Ddpm,
+            warm_start: None,
         }
     }
 }
@@ -455,6 +530,11 @@ impl SamplerConfig {
         if let Sampler::Ddim { steps, eta } = self.sampler {
             if steps < 1 || eta.is_nan() || eta < 0.0 {
                 return bad(format!("DDIM steps {steps} must be ≥ 1 and η = {eta} ≥ 0"));
+            }
+        }
+        if let Some(w) = self.warm_start {
+            if w.steps < 1 {
+                return bad(format!("warm start steps {} must be ≥ 1", w.steps));
             }
         }
         if let Guidance::Cfg { w } = self.guidance {

@@ -16,7 +16,7 @@ use d3d_nn::d3d::{
     D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch, TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
-use d3d_nn::diffusion::Sampler;
+use d3d_nn::diffusion::{Sampler, WarmStartConfig};
 use d3d_nn::unet::UnetConfig;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
@@ -141,7 +141,7 @@ fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
     ] {
         model.cfg.sampler.sampler = sampler.clone();
         let got = model
-            .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, Some(1))
+            .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, None, Some(1))
             .expect("sample");
         let err = (got - x.repeat([4, 1, 1])).abs().max().double_value(&[]);
         eprintln!("{sampler:?}: max error {err:.4}");
@@ -261,6 +261,46 @@ fn planner_keeps_the_history_and_save_load_round_trips() {
         .err()
         .expect("corrupt");
     assert!(e.to_string().contains("model.safetensors"), "{e}");
+}
+
+#[test]
+fn warm_started_plans_start_from_the_hint() {
+    // An untrained model: a cold plan is noise, a plan warm-started at k0 = 0 (ᾱ₀ ≈ 1, one
+    // step) must stay next to the hint; the inpainted history stays exact either way.
+    let _g = setup();
+    let mut cfg = tiny("Toy-v0");
+    // K = 200: √(1 − ᾱ₀) ≈ 0.016 (K = 10 would noise the hint by 0.17)
+    cfg.diffusion_steps = 200;
+    cfg.sampler.warm_start = Some(WarmStartConfig { k0: 0, steps: 1 });
+    let model = D3dModel::new(&cfg, identity_meta(3, 2), Device::Cpu).expect("model");
+    let mut p = DiffusionPlanner::new(model);
+    let h = cfg.horizon;
+    let hint: Vec<Vec<f64>> = (0..h)
+        .map(|k| {
+            let x = k as f64 / h as f64;
+            vec![0.8 * x - 0.4, 0.5 - x, 0.3 * (3.0 * x).sin()]
+        })
+        .collect();
+    let hist = vec![hint[..2].to_vec()];
+    let gap = |plan: &[Vec<f64>]| {
+        plan.iter()
+            .zip(&hint)
+            .skip(2)
+            .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+            .fold(0.0, f64::max)
+    };
+    let warm = p.plan_warm(&hist, &[Some(hint.clone())]).expect("warm");
+    let cold = p.plan_warm(&hist, &[None]).expect("cold");
+    assert_eq!(&warm[0][..2], &hint[..2]);
+    assert!(gap(&warm[0]) < 0.05, "warm plan {} from its hint", gap(&warm[0]));
+    assert!(gap(&cold[0]) > 0.3, "cold plan only {} from the hint", gap(&cold[0]));
+    // k0 must lie below K
+    cfg.sampler.warm_start = Some(WarmStartConfig {
+        k0: cfg.diffusion_steps,
+        steps: 1,
+    });
+    let e = cfg.validate().err().expect("k0 = K");
+    assert!(e.to_string().contains("warm start"), "{e}");
 }
 
 #[test]

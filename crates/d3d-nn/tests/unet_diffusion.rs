@@ -483,6 +483,7 @@ fn cfg(sampler: Sampler, temperature: Temperature) -> SamplerConfig {
         temperature,
         clip_denoised: true,
         sampler,
+        warm_start: None,
     }
 }
 
