@@ -10,7 +10,9 @@
 #   .deps/fonts/DejaVuSans.ttf                the figures' font, from the matplotlib wheel
 #   libhdf5-dev                              Debian package, for hdf5-metno
 #
-# Usage: scripts/deps.sh [build|test]   (test also makes .deps/pyref, the test/bench-only Python
+# Usage: scripts/deps.sh [build|test|cuda]   (cuda: .deps/libtorch-cuda, the full torch==2.13.0
+#                                       with its CUDA wheels, for `make build-cuda`)
+#        scripts/deps.sh [build|test]   (test also makes .deps/pyref, the test/bench-only Python
 #                                       reference: Gymnasium, minari, h5py and the full
 #                                       torch==2.13.0 (with its CUDA wheels, ~4 GB) so PyTorch can
 #                                       run the reference networks; the light .deps/torch venv
@@ -107,6 +109,22 @@ fi
 if [ ! -e "$DEPS/libtorch/lib/libtorch_cpu.so" ]; then
     site=$("$TV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
     ln -sfn "$site/torch" "$DEPS/libtorch"
+fi
+
+# --- CUDA libtorch (make build-cuda): the full torch==2.13.0 with its CUDA wheels ----------------
+if [ "$what" = cuda ]; then
+    CV=$DEPS/torch-cuda/venv
+    if [ ! -e "$CV/.done" ]; then
+        log "installing the full torch==2.13.0 (CUDA run-time, several GB) into $CV"
+        rm -rf "$CV"
+        "$PY" -m venv "$CV"
+        "$CV/bin/pip" install -q torch==2.13.0 >&2
+        touch "$CV/.done"
+    fi
+    if [ ! -e "$DEPS/libtorch-cuda/lib/libtorch_cuda.so" ]; then
+        site=$("$CV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+        ln -sfn "$site/torch" "$DEPS/libtorch-cuda"
+    fi
 fi
 
 # --- test-only Python reference (never used by the product) ----------------------------------

@@ -463,15 +463,22 @@ impl Adam {
             });
             let bc1 = 1.0 - ADAM_B1.powi(t);
             let bc2 = 1.0 - ADAM_B2.powi(t);
+            // torch's Adam, p −= (lr/bc1) · m / (√v/√bc2 + ε), in as few passes over memory as
+            // tch's in-place ops allow (it runs over every parameter each step: 60M for the
+            // paper preset): m ← lerp(m, g, 1−β1), v ← lerp(v, g², 1−β2), and
+            // p ← p + m / d with d = (√v + ε√bc2) · (−1 / ((lr/bc1) √bc2)).
+            let step_size = lr / bc1;
+            let sbc2 = bc2.sqrt();
             for ((_, p, m, v), g) in self.params.iter_mut().zip(grads) {
                 let Some(g) = g else { continue };
-                let g = g * scale;
-                let _ = m.g_mul_scalar_(ADAM_B1).g_add_(&(&g * (1.0 - ADAM_B1)));
-                let _ = v
-                    .g_mul_scalar_(ADAM_B2)
-                    .g_add_(&(g.square() * (1.0 - ADAM_B2)));
-                let denom = (&*v / bc2).sqrt() + ADAM_EPS;
-                let _ = p.g_sub_(&(&*m / denom * (lr / bc1)));
+                let g = if scale == 1.0 { g } else { g * scale };
+                let _ = m.lerp_(&g, 1.0 - ADAM_B1);
+                let _ = v.lerp_(&g.square(), 1.0 - ADAM_B2);
+                let mut denom = v.sqrt();
+                let _ = denom
+                    .g_add_scalar_(ADAM_EPS * sbc2)
+                    .g_mul_scalar_(-1.0 / (step_size * sbc2));
+                let _ = p.addcdiv_(m, &denom);
             }
         });
     }
@@ -914,6 +921,46 @@ impl Planner for DiffusionPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Our Adam (saved moments) takes the same steps as libtorch's own (`tch::nn::Adam`, the
+    /// C++ torch::optim::Adam with torch's defaults), with and without gradient clipping.
+    #[test]
+    fn adam_matches_libtorchs() {
+        use tch::nn::OptimizerConfig;
+        for clip in [None, Some(0.05)] {
+            tch::manual_seed(3);
+            let ours_vs = VarStore::new(Device::Cpu);
+            let a = ours_vs.root().randn("a", &[7, 5], 0.0, 1.0);
+            let b = ours_vs.root().randn("b", &[5], 0.0, 1.0);
+            let mut ref_vs = VarStore::new(Device::Cpu);
+            let ra = ref_vs.root().zeros("a", &[7, 5]);
+            let rb = ref_vs.root().zeros("b", &[5]);
+            ref_vs.copy(&ours_vs).expect("copy");
+            let a0 = a.copy();
+            let mut ours = Adam::new(&ours_vs);
+            let mut theirs = tch::nn::Adam::default().build(&ref_vs, 1e-2).expect("adam");
+            let x = Tensor::randn([11, 7], (Kind::Float, Device::Cpu));
+            let loss = |a: &Tensor, b: &Tensor| (x.matmul(a) + b).tanh().square().sum(Kind::Float);
+            for _ in 0..20 {
+                ours.zero_grad();
+                loss(&a, &b).backward();
+                ours.step(1e-2, clip);
+                theirs.zero_grad();
+                loss(&ra, &rb).backward();
+                if let Some(c) = clip {
+                    theirs.clip_grad_norm(c);
+                }
+                theirs.step();
+            }
+            let gap = f64::max(
+                (&a - &ra).abs().max().double_value(&[]),
+                (&b - &rb).abs().max().double_value(&[]),
+            );
+            assert!(gap < 1e-5, "clip {clip:?}: parameters {gap} apart");
+            let moved = (&a - &a0).abs().max().double_value(&[]);
+            assert!(moved > 0.05, "20 steps of lr 1e-2 moved the parameters by only {moved}");
+        }
+    }
 
     #[test]
     fn presets_validate_and_bad_values_are_named() {
