@@ -63,7 +63,7 @@ fn td3_bench(args: &Td3BenchArgs) -> Result<()> {
         let a: Vec<f32> = (0..spec.act_dim)
             .map(|_| rng.random_range(-1.0..1.0))
             .collect();
-        buf.push(&o, &a, rng.random_range(-1.0..1.0), &o, false);
+        buf.push(&o, &a, rng.random_range(-1.0..1.0), &o, false, false);
     }
     let mut rows = Vec::new();
     for &threads in &args.threads {

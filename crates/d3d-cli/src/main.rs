@@ -71,7 +71,10 @@ fn main() -> ExitCode {
             return ExitCode::SUCCESS;
         }
         Err(e) => {
-            eprintln!("d3d: {} (see --help)", clap_one_line(&e.render().to_string()));
+            eprintln!(
+                "d3d: {} (see --help)",
+                clap_one_line(&e.render().to_string())
+            );
             return ExitCode::from(2);
         }
     };
@@ -103,7 +106,10 @@ fn clap_one_line(text: &str) -> String {
         .lines()
         .take_while(|l| !l.trim().is_empty())
         .collect();
-    para.join(" ").split_whitespace().collect::<Vec<_>>().join(" ")
+    para.join(" ")
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.

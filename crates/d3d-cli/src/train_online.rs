@@ -1,13 +1,16 @@
 //! `d3d train-online td3`: TD3 trained online on a MuJoCo task (d3d-nn `online`), with a
 //! progress bar, `metrics.jsonl`, periodic evaluation, policy checkpoints at fixed intervals
-//! (each with its evaluated return, `checkpoints.jsonl`) and `--resume` after a kill.
+//! (each with its evaluated return, `checkpoints.jsonl`) and `--resume` after a kill;
+//! `--save-replay` writes every transition the run collected as a D4RL dataset.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use d3d_core::MetaValue;
 use d3d_mujoco::EnvOptions;
-use d3d_nn::online::{train_td3, OnlineConfig};
+use d3d_nn::online::{check_replay_complete, export_replay, train_td3, OnlineConfig};
 use d3d_nn::td3::Td3Config;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -53,6 +56,12 @@ pub struct Td3Args {
     /// cpu, cuda or cuda:N (auto: cuda when available).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// After training, write every transition the run collected, in order, as a D4RL HDF5
+    /// dataset (metadata policy = td3-replay). With --steps at the step where the policy
+    /// reaches medium level, this is D4RL's medium-replay. Needs the whole run in the replay
+    /// buffer: not resumed without state/replay.safetensors, --steps at most its size (1M).
+    #[arg(long, value_name = "FILE")]
+    save_replay: Option<PathBuf>,
 }
 
 /// Parses `--device auto|cpu|cuda[:N]`.
@@ -95,6 +104,21 @@ fn td3(a: &Td3Args) -> Result<()> {
             ..Td3Config::default()
         },
     };
+    if let Some(file) = &a.save_replay {
+        // refuse before training, not after it
+        let ctx = || format!("--save-replay {}", file.display());
+        anyhow::ensure!(
+            a.steps <= cfg.td3.buffer_size,
+            "{}: --steps {} is more than the replay buffer holds ({}), the oldest transitions \
+             would be overwritten",
+            ctx(),
+            a.steps,
+            cfg.td3.buffer_size
+        );
+        if a.resume {
+            check_replay_complete(&a.out).with_context(ctx)?;
+        }
+    }
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let bar = ProgressBar::new(a.steps as u64);
     bar.set_style(
@@ -130,5 +154,37 @@ fn td3(a: &Td3Args) -> Result<()> {
             r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}"))
         );
     }
+    if let Some(file) = &a.save_replay {
+        save_replay(&a.out, file).with_context(|| format!("--save-replay {}", file.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes the run's replay buffer (every transition, in order) as a D4RL dataset.
+fn save_replay(run: &Path, file: &Path) -> Result<()> {
+    let (mut ds, info) = export_replay(run)?;
+    let mut meta = BTreeMap::new();
+    meta.insert("env".to_string(), MetaValue::Str(info.config.env.clone()));
+    meta.insert("policy".to_string(), MetaValue::Str("td3-replay".into()));
+    meta.insert("seed".to_string(), MetaValue::Int(info.config.seed as i64));
+    meta.insert("steps".to_string(), MetaValue::Int(info.step as i64));
+    meta.insert(
+        "d3d_version".to_string(),
+        MetaValue::Str(env!("CARGO_PKG_VERSION").to_string()),
+    );
+    if let Some(c) = info.config.use_contact_forces {
+        meta.insert("use_contact_forces".to_string(), MetaValue::Bool(c));
+    }
+    ds.metadata = meta;
+    d3d_data::write_d4rl(file, &ds)?;
+    let s = ds.stats();
+    println!(
+        "replay: {} transitions, {} episodes, return {:.1} ± {:.1} -> {}",
+        s.transitions,
+        s.episodes,
+        s.return_mean,
+        s.return_std,
+        file.display()
+    );
     Ok(())
 }

@@ -164,7 +164,15 @@ fn collect_train_resume_eval() {
     assert_eq!(v["warm_start"]["k0"], 4);
     assert_eq!(v["label"], "D3D-warm");
     assert_eq!(v["dataset"], "random");
-    let base = ["eval", "--run", s(&run), "--episodes", "1", "--drop-rates", "0"];
+    let base = [
+        "eval",
+        "--run",
+        s(&run),
+        "--episodes",
+        "1",
+        "--drop-rates",
+        "0",
+    ];
     let with = |extra: &[&str]| {
         let mut a = base.to_vec();
         a.extend_from_slice(extra);

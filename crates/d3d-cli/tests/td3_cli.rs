@@ -1,6 +1,7 @@
 //! TD3 through the CLI in seconds: train-online writes its run folder (config, metrics,
 //! checkpoints with evaluated returns, policies), refuses to overwrite a run, resumes from the
-//! last checkpoint after a stop, and `d3d eval` runs a saved policy under drops.
+//! last checkpoint after a stop, and `d3d eval` runs a saved policy under drops; `--save-replay`
+//! writes every transition of a run as a D4RL dataset and refuses runs whose buffer lost some.
 
 use std::process::{Command, Output};
 
@@ -166,4 +167,126 @@ fn resume_without_replay_buffer_refills_it() {
         ck.last().map(|c| c["step"].clone()),
         Some(serde_json::json!(900))
     );
+}
+
+/// The one stderr line of a failed run (exit 2).
+fn failed(out: &Output) -> String {
+    assert_eq!(out.status.code(), Some(2), "{:?}", out);
+    let err = String::from_utf8_lossy(&out.stderr).trim().to_string();
+    assert_eq!(err.lines().count(), 1, "{err}");
+    err
+}
+
+#[test]
+fn save_replay_writes_every_transition_in_order() {
+    use d3d_core::MetaValue;
+    let dir = tempfile::tempdir().expect("tmp");
+    let run = dir.path().join("run");
+    let run_s = run.to_str().expect("path");
+    let file = |name: &str| dir.path().join(name);
+    let base = [
+        "train-online",
+        "td3",
+        "--env",
+        "Hopper-v4",
+        "--seed",
+        "2",
+        "--start-steps",
+        "300",
+        "--eval-interval",
+        "600",
+        "--eval-episodes",
+        "1",
+        "--checkpoint-interval",
+        "600",
+        "--out",
+        run_s,
+    ];
+    let replay = file("replay.hdf5");
+    let replay_s = replay.to_str().expect("path");
+    // stopped at 600 and resumed with its buffer: the file still holds the whole run
+    ok(&d3d(&[&base[..], &["--steps", "600"]].concat()));
+    ok(&d3d(&[
+        &base[..],
+        &["--steps", "1200", "--resume", "--save-replay", replay_s],
+    ]
+    .concat()));
+    let ds = d3d_data::read_d4rl(&replay).expect("read replay");
+    assert_eq!(ds.len(), 1200);
+    assert_eq!((ds.obs_dim, ds.act_dim), (11, 3));
+    assert_eq!(ds.metadata["policy"], MetaValue::Str("td3-replay".into()));
+    assert_eq!(ds.metadata["env"], MetaValue::Str("Hopper-v4".into()));
+    assert_eq!(ds.metadata["seed"], MetaValue::Int(2));
+    assert_eq!(ds.metadata["steps"], MetaValue::Int(1200));
+    // early Hopper episodes fall over; each episode is one chain of observations
+    assert!(ds.terminals.iter().any(|t| *t));
+    let episodes = ds.episodes();
+    assert!(episodes.len() > 2);
+    let next = ds.next_observations.as_ref().expect("next_observations");
+    let o = ds.obs_dim;
+    for e in &episodes {
+        assert!(e.len() <= 1000);
+        for i in e.start..e.end - 1 {
+            assert_eq!(
+                next[i * o..(i + 1) * o],
+                ds.observations[(i + 1) * o..(i + 2) * o]
+            );
+        }
+    }
+    // episodes start at a reset: near Hopper's initial state (noise ±0.005 around
+    // qpos [0, 1.25, 0...], so obs[0] = height 1.25)
+    for e in &episodes {
+        let h = ds.observations[e.start * o];
+        assert!(
+            (h - 1.25).abs() < 0.01,
+            "episode at {} starts at height {h}",
+            e.start
+        );
+    }
+
+    // a resume that finds the run already at --steps trains nothing and writes the same file
+    let again = file("again.hdf5");
+    ok(&d3d(&[
+        &base[..],
+        &["--steps", "1200", "--resume", "--save-replay"],
+        &[again.to_str().expect("path")],
+    ]
+    .concat()));
+    assert_eq!(d3d_data::read_d4rl(&again).expect("read again"), ds);
+
+    // more steps than the buffer holds: refused before training
+    let big = d3d(&[
+        "train-online",
+        "td3",
+        "--env",
+        "Hopper-v4",
+        "--steps",
+        "2000000",
+        "--out",
+        file("big").to_str().expect("path"),
+        "--save-replay",
+        file("big.hdf5").to_str().expect("path"),
+    ]);
+    assert!(failed(&big).contains("--save-replay"));
+    assert!(!file("big").exists());
+
+    // the buffer gone: refused before training, naming the flag and the run folder
+    std::fs::remove_file(run.join("state/replay.safetensors")).expect("rm replay");
+    let lost = file("lost.hdf5");
+    let lost_s = lost.to_str().expect("path");
+    let resumed = [&base[..], &["--steps", "1300", "--resume"]].concat();
+    let err = failed(&d3d(&[&resumed[..], &["--save-replay", lost_s]].concat()));
+    assert!(
+        err.contains("--save-replay") && err.contains(run_s),
+        "{err}"
+    );
+    assert!(!lost.exists());
+    // resumed without it (the buffer refilled from step 1200): refused from then on
+    ok(&d3d(&resumed));
+    let err = failed(&d3d(&[&resumed[..], &["--save-replay", lost_s]].concat()));
+    assert!(
+        err.contains("resumed at step 1200") && err.contains(run_s),
+        "{err}"
+    );
+    assert!(!lost.exists());
 }

@@ -419,10 +419,22 @@ mod tests {
             .collect();
         assert_eq!(p.hints[1], Some(plan0));
         // plan 1 from [s0, s1]; plan 2 from [s1, s2] (C = 2 full): one step along, last repeated
-        let h2 = vec![real(1), vec![1.0, 2.0], vec![1.0, 3.0], vec![1.0, 4.0], vec![1.0, 4.0]];
+        let h2 = vec![
+            real(1),
+            vec![1.0, 2.0],
+            vec![1.0, 3.0],
+            vec![1.0, 4.0],
+            vec![1.0, 4.0],
+        ];
         assert_eq!(p.hints[2], Some(h2));
         // a dropped step is planned from the estimate, hinted the same way
-        let h3 = vec![real(2), vec![2.0, 2.0], vec![2.0, 3.0], vec![2.0, 4.0], vec![2.0, 4.0]];
+        let h3 = vec![
+            real(2),
+            vec![2.0, 2.0],
+            vec![2.0, 3.0],
+            vec![2.0, 4.0],
+            vec![2.0, 4.0],
+        ];
         assert_eq!(p.hints[3], Some(h3));
         assert_eq!(p.hints.len(), 4);
     }

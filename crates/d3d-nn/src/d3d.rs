@@ -862,16 +862,26 @@ impl Planner for DiffusionPlanner {
         let lengths = Tensor::from_slice(&lengths).to_device(dev);
         let returns = Tensor::full([n as i64, 1], self.target_return, (Kind::Float, dev));
         let warm = match self.model.cfg.sampler.warm_start {
-            Some(_) if warm.len() == n && warm.iter().all(|w| w.as_ref().is_some_and(|p| p.len() == h)) => {
+            Some(_)
+                if warm.len() == n
+                    && warm
+                        .iter()
+                        .all(|w| w.as_ref().is_some_and(|p| p.len() == h)) =>
+            {
                 let rows: Vec<&Vec<f64>> = warm.iter().flatten().flatten().collect();
-                Some(self.normalized(&rows)?.reshape([n as i64, h as i64, d as i64]))
+                Some(
+                    self.normalized(&rows)?
+                        .reshape([n as i64, h as i64, d as i64]),
+                )
             }
             _ => None,
         };
-        let x = self
-            .model
-            .sample_normalized(&history, &lengths, &returns, warm.as_ref(), None)
-            .map_err(planner_err)?;
+        // guidance doubles the rows
+        let x = crate::with_threads_for(2 * n, || {
+            self.model
+                .sample_normalized(&history, &lengths, &returns, warm.as_ref(), None)
+        })
+        .map_err(planner_err)?;
         let flat: Vec<f32> =
             Vec::<f32>::try_from(x.to_device(Device::Cpu).flatten(0, -1)).map_err(planner_err)?;
         let norm = &self.model.meta.normalizer;
@@ -898,9 +908,7 @@ impl Planner for DiffusionPlanner {
         }
         let s = self.normalized(&pairs.iter().map(|p| &p.0).collect::<Vec<_>>())?;
         let s2 = self.normalized(&pairs.iter().map(|p| &p.1).collect::<Vec<_>>())?;
-        let a = self
-            .model
-            .inverse_normalized(&s, &s2)
+        let a = crate::with_threads_for(pairs.len(), || self.model.inverse_normalized(&s, &s2))
             .to_device(Device::Cpu);
         let act = self.model.meta.act_dim;
         let flat: Vec<f32> = Vec::<f32>::try_from(a.flatten(0, -1)).map_err(planner_err)?;
@@ -958,7 +966,10 @@ mod tests {
             );
             assert!(gap < 1e-5, "clip {clip:?}: parameters {gap} apart");
             let moved = (&a - &a0).abs().max().double_value(&[]);
-            assert!(moved > 0.05, "20 steps of lr 1e-2 moved the parameters by only {moved}");
+            assert!(
+                moved > 0.05,
+                "20 steps of lr 1e-2 moved the parameters by only {moved}"
+            );
         }
     }
 

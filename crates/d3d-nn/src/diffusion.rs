@@ -422,7 +422,7 @@ impl std::fmt::Display for Sampler {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match *self {
             Sampler::Ddpm => write!(f, "ddpm"),
-            Sampler::Ddim { steps, eta } if eta == 0.0 => write!(f, "ddim:{steps}"),
+            Sampler::Ddim { steps, eta: 0.0 } => write!(f, "ddim:{steps}"),
             Sampler::Ddim { steps, eta } => write!(f, "ddim:{steps}:{eta}"),
         }
     }

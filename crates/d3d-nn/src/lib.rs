@@ -51,3 +51,21 @@ impl NnError {
 pub fn set_threads(n: usize) {
     tch::set_num_threads(n.max(1) as i32);
 }
+
+/// Network batches with fewer rows than this run on one libtorch thread: below it the
+/// threads' hand-offs cost more than they save (one D3D decision, the CFG pair of 2 rows,
+/// measured slower on 2 threads than on 1; `d3d bench d3d`).
+pub const ONE_THREAD_BELOW_ROWS: usize = 8;
+
+/// Runs `f` with libtorch on one intra-op thread when `rows` < [`ONE_THREAD_BELOW_ROWS`], then
+/// restores the thread count; larger batches keep the count set by [`set_threads`].
+pub fn with_threads_for<R>(rows: usize, f: impl FnOnce() -> R) -> R {
+    let n = tch::get_num_threads();
+    if rows >= ONE_THREAD_BELOW_ROWS || n <= 1 {
+        return f();
+    }
+    tch::set_num_threads(1);
+    let r = f();
+    tch::set_num_threads(n);
+    r
+}

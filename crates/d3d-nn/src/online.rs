@@ -10,13 +10,17 @@
 //! the episode in progress (the env restarts with a fresh reset). A run whose
 //! `state/replay.safetensors` is missing (the buffer is large; nets and state are small enough to
 //! keep) resumes with an empty buffer, refilled by the current policy for 10k steps first.
+//!
+//! [`export_replay`] reads a run folder's buffer back as a D4RL dataset, every transition the
+//! run collected in order (D4RL's "replay" datasets); it refuses a run whose buffer lost some
+//! (a resume that refilled it, or more steps than the buffer holds).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use d3d_core::{
-    mean_ci, run_episodes, scores, Agent, DropConfig, DropModel, Env, EnvError, FrameDrop,
+    mean_ci, run_episodes, scores, Agent, Dataset, DropConfig, DropModel, Env, EnvError, FrameDrop,
 };
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -77,6 +81,10 @@ struct ResumeState {
     updates: usize,
     episodes: usize,
     rng: ChaCha8Rng,
+    /// The step from which the replay buffer holds every transition: 0, or the step of a resume
+    /// that found no `replay.safetensors` and refilled the buffer.
+    #[serde(default)]
+    replay_since: usize,
 }
 
 /// Errors of a training run.
@@ -208,6 +216,7 @@ pub fn train_td3<E: Env>(
     let mut episodes = 0usize;
     // updates wait until the buffer holds this many transitions (after a resume without it)
     let mut refill = 0usize;
+    let mut replay_since = 0usize;
     let state_json = state_dir.join("state.json");
     if resume && state_json.is_file() {
         let saved: OnlineConfig = toml::from_str(
@@ -228,10 +237,12 @@ pub fn train_td3<E: Env>(
         let replay = state_dir.join("replay.safetensors");
         if replay.is_file() {
             buffer = ReplayBuffer::load(&replay, spec.obs_dim, spec.act_dim)?;
+            replay_since = st.replay_since;
         } else {
             // The buffer is too large to travel (e.g. only nets + state were kept): refill it
             // with the current policy before updating again.
             refill = REFILL_STEPS;
+            replay_since = st.step;
         }
         td3.updates = st.updates;
         rng = st.rng;
@@ -297,7 +308,14 @@ pub fn train_td3<E: Env>(
                 .collect()
         };
         let st = env.step(&action)?;
-        buffer.push(&obs, &action, st.reward, &st.obs, st.terminated);
+        buffer.push(
+            &obs,
+            &action,
+            st.reward,
+            &st.obs,
+            st.terminated,
+            st.truncated,
+        );
         ep_return += st.reward;
         step += 1;
         if st.terminated || st.truncated {
@@ -390,6 +408,7 @@ pub fn train_td3<E: Env>(
                     updates: td3.updates,
                     episodes,
                     rng: rng.clone(),
+                    replay_since,
                 };
                 write_atomic(
                     &state_json,
@@ -412,4 +431,189 @@ pub fn read_checkpoints(dir: &Path) -> Result<Vec<CheckpointRecord>, TrainError>
     text.lines()
         .map(|l| serde_json::from_str(l).map_err(|e| run_err(&p, e)))
         .collect()
+}
+
+/// What [`export_replay`] read besides the transitions.
+#[derive(Debug, Clone)]
+pub struct ReplayExport {
+    /// The run's `config.toml`.
+    pub config: OnlineConfig,
+    /// Environment steps of the run's last saved state (= transitions exported).
+    pub step: usize,
+    /// Episodes the run finished by then.
+    pub episodes: usize,
+}
+
+fn read_resume_state(dir: &Path) -> Result<ResumeState, TrainError> {
+    let p = dir.join("state").join("state.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| {
+        run_err(
+            dir,
+            format!(
+                "no saved run state (state/state.json: {e}); the run has not reached a checkpoint"
+            ),
+        )
+    })?;
+    serde_json::from_str(&text).map_err(|e| run_err(&p, format!("bad resume state ({e})")))
+}
+
+/// Why the buffer of a run at state `st` lacks transitions, if it does (before reading it).
+fn replay_gap(dir: &Path, st: &ResumeState) -> Option<String> {
+    if st.replay_since > 0 {
+        Some(format!(
+            "the replay buffer does not hold the whole run: the run was resumed at step {} \
+             without state/replay.safetensors, so the transitions before it are gone",
+            st.replay_since
+        ))
+    } else if !dir.join("state").join("replay.safetensors").is_file() {
+        Some(format!(
+            "the replay buffer is missing (state/replay.safetensors), so the transitions of \
+             steps 0..{} are gone",
+            st.step
+        ))
+    } else {
+        None
+    }
+}
+
+/// Checks, before a run is continued, that its saved state still has every transition it
+/// collected (see [`export_replay`]); a folder without saved state passes.
+pub fn check_replay_complete(dir: &Path) -> Result<(), TrainError> {
+    if !dir.join("state").join("state.json").is_file() {
+        return Ok(());
+    }
+    let st = read_resume_state(dir)?;
+    match replay_gap(dir, &st) {
+        Some(why) => Err(run_err(dir, why)),
+        None => Ok(()),
+    }
+}
+
+/// The transitions a run folder's TD3 run collected, oldest first, as a D4RL dataset (no
+/// metadata; see [`ReplayBuffer::to_dataset`]), read from `config.toml`, `state/state.json` and
+/// `state/replay.safetensors` (the state of its last checkpoint; the final step of a run is
+/// always one). Errors, naming the folder, when the buffer does not hold the whole run: a resume
+/// refilled it, the run has more steps than the buffer holds, or the buffer is missing.
+pub fn export_replay(dir: &Path) -> Result<(Dataset, ReplayExport), TrainError> {
+    let config_path = dir.join("config.toml");
+    let config: OnlineConfig = toml::from_str(
+        &std::fs::read_to_string(&config_path)
+            .map_err(|e| run_err(dir, format!("not a TD3 run folder (config.toml: {e})")))?,
+    )
+    .map_err(|e| run_err(&config_path, format!("bad config ({e})")))?;
+    let st = read_resume_state(dir)?;
+    if let Some(why) = replay_gap(dir, &st) {
+        return Err(run_err(dir, why));
+    }
+    let buffer = ReplayBuffer::read(&dir.join("state").join("replay.safetensors"))?;
+    if st.step > buffer.capacity() {
+        return Err(run_err(
+            dir,
+            format!(
+                "the run has {} steps, more than its replay buffer holds ({}): the oldest \
+                 transitions were overwritten",
+                st.step,
+                buffer.capacity()
+            ),
+        ));
+    }
+    if buffer.len() != st.step {
+        return Err(run_err(
+            dir,
+            format!(
+                "the replay buffer holds {} transitions but the saved state is at step {} \
+                 (a run stopped between the two saves; resume it to its --steps first)",
+                buffer.len(),
+                st.step
+            ),
+        ));
+    }
+    let ds = buffer.to_dataset()?;
+    Ok((
+        ds,
+        ReplayExport {
+            config,
+            step: st.step,
+            episodes: st.episodes,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run folder at `step` whose buffer (capacity `capacity`) holds `len` transitions.
+    fn run_folder(dir: &Path, step: usize, len: usize, capacity: usize, replay_since: usize) {
+        let cfg = OnlineConfig {
+            env: "Hopper-v4".into(),
+            use_contact_forces: None,
+            steps: step,
+            seed: 0,
+            eval_interval: 10,
+            eval_episodes: 1,
+            checkpoint_interval: 10,
+            td3: Td3Config::default(),
+        };
+        std::fs::create_dir_all(dir.join("state")).expect("mkdir");
+        write_atomic(
+            &dir.join("config.toml"),
+            &toml::to_string(&cfg).expect("toml"),
+        )
+        .expect("config");
+        let st = ResumeState {
+            step,
+            updates: 0,
+            episodes: 0,
+            rng: rng(0),
+            replay_since,
+        };
+        let json = serde_json::to_string(&st).expect("json");
+        write_atomic(&dir.join("state/state.json"), &json).expect("state");
+        let mut buf = ReplayBuffer::new(2, 1, capacity);
+        for t in 0..len {
+            let o = [t as f64, 0.0];
+            buf.push(&o, &[0.0], 1.0, &[t as f64 + 1.0, 0.0], false, false);
+        }
+        buf.save(&dir.join("state/replay.safetensors"))
+            .expect("replay");
+    }
+
+    #[test]
+    fn old_resume_state_reads_with_replay_since_zero() {
+        let st = ResumeState {
+            step: 5,
+            updates: 1,
+            episodes: 2,
+            rng: rng(0),
+            replay_since: 3,
+        };
+        let mut v = serde_json::to_value(&st).expect("json");
+        v.as_object_mut().expect("object").remove("replay_since");
+        let back: ResumeState = serde_json::from_value(v).expect("parse");
+        assert_eq!((back.step, back.replay_since), (5, 0));
+    }
+
+    #[test]
+    fn export_replay_refuses_incomplete_buffers() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let dir = tmp.path();
+        run_folder(dir, 12, 12, 100, 0);
+        let (ds, info) = export_replay(dir).expect("export");
+        assert_eq!((ds.len(), info.step, ds.obs_dim), (12, 12, 2));
+        assert!(check_replay_complete(dir).is_ok());
+
+        let err = |dir: &Path| export_replay(dir).expect_err("refused").to_string();
+        run_folder(dir, 12, 12, 100, 4);
+        assert!(err(dir).contains("resumed at step 4"), "{}", err(dir));
+        assert!(check_replay_complete(dir).is_err());
+        run_folder(dir, 12, 12, 8, 0);
+        assert!(err(dir).contains("overwritten"), "{}", err(dir));
+        run_folder(dir, 12, 10, 100, 0);
+        assert!(err(dir).contains("holds 10 transitions"), "{}", err(dir));
+        std::fs::remove_file(dir.join("state/replay.safetensors")).expect("rm");
+        assert!(err(dir).contains("missing"), "{}", err(dir));
+        assert!(err(dir).contains(&dir.display().to_string()));
+        assert!(check_replay_complete(dir).is_err());
+    }
 }

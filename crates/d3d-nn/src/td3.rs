@@ -355,6 +355,7 @@ mod tests {
                 -f64::from((a - 0.5) * (a - 0.5)),
                 &[0.0],
                 true,
+                false,
             );
         }
         let cfg = Td3Config {

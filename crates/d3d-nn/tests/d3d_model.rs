@@ -292,14 +292,22 @@ fn warm_started_plans_start_from_the_hint() {
     let warm = p.plan_warm(&hist, &[Some(hint.clone())]).expect("warm");
     let cold = p.plan_warm(&hist, &[None]).expect("cold");
     assert_eq!(&warm[0][..2], &hint[..2]);
-    assert!(gap(&warm[0]) < 0.05, "warm plan {} from its hint", gap(&warm[0]));
-    assert!(gap(&cold[0]) > 0.3, "cold plan only {} from the hint", gap(&cold[0]));
+    assert!(
+        gap(&warm[0]) < 0.05,
+        "warm plan {} from its hint",
+        gap(&warm[0])
+    );
+    assert!(
+        gap(&cold[0]) > 0.3,
+        "cold plan only {} from the hint",
+        gap(&cold[0])
+    );
     // k0 must lie below K
     cfg.sampler.warm_start = Some(WarmStartConfig {
         k0: cfg.diffusion_steps,
         steps: 1,
     });
-    let e = cfg.validate().err().expect("k0 = K");
+    let e = cfg.validate().expect_err("k0 = K");
     assert!(e.to_string().contains("warm start"), "{e}");
 }
 
