@@ -7,6 +7,10 @@ the parameter names and count are DD's.
 Usage (run with the test-only reference Python, .deps/pyref/bin/python, which has the full torch):
   dd_unet_ref.py count   [--transition-dim 11] [--dim 128] [--dim-mults 1,4,8] [--kernel 5] [--no-returns]
       prints `params N` for that net (defaults: the paper preset on Hopper).
+  dd_unet_ref.py train-bench [--horizon 100] [--batch 32] [--threads 1] [net options]
+      ms per train step (U-Net ε-loss + inverse dynamics, Adam) on the same networks.
+  dd_unet_ref.py decision-bench [--steps 5] [--rows 2] [--horizon 32] [--threads 1] [net options]
+      ms per decision (--steps U-Net calls on --rows rows + the inverse dynamics).
   dd_unet_ref.py forward --weights W.safetensors --inputs IN.safetensors --out OUT.safetensors [net options]
       loads d3d's U-Net weights (d3d parameter names, mapped by `dd_name`), reads x [B,H,obs] f32,
       t [B] i64, returns [B,1] f32 from IN and writes `cond` (use_dropout=False) and `uncond`
@@ -319,9 +323,49 @@ def train_bench(model, args):
                       "dim_mults": args.dim_mults, "batch": b, "train_step_ms": ms}))
 
 
+def decision_bench(model, args):
+    """Milliseconds per D3D decision on the same networks as `d3d bench d3d`: `--steps` U-Net
+    calls (the sampler's denoising steps) on `--rows` rows (2 per episode: the CFG pair in one
+    batch), each followed by the guided combination and a DDIM-style update, then the inverse
+    dynamics on one pair per episode; no_grad, eval mode. The sampler arithmetic is the minimal
+    one, so this is a lower bound for PyTorch."""
+    import time
+    obs, h, rows = args.transition_dim, args.horizon, args.rows
+    hid = args.inv_hidden
+    inv = nn.Sequential(nn.Linear(2 * obs, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU(),
+                        nn.Linear(hid, args.act_dim))
+    model.eval()
+    n = rows // 2
+    r = torch.rand(n, 1)
+    s, s2 = torch.randn(n, obs), torch.randn(n, obs)
+
+    @torch.no_grad()
+    def decide():
+        x = torch.randn(n, h, obs) * 0.5
+        for k in reversed(range(args.steps)):
+            t = torch.full((rows,), k * 100 // args.steps, dtype=torch.long)
+            xx = torch.cat([x, x], 0)
+            rr = torch.cat([r, r], 0)
+            eps = model(xx, None, t, rr, use_dropout=False)
+            e = eps[n:] + 1.2 * (eps[:n] - eps[n:])
+            x0 = (x - 0.3 * e).clamp(-1, 1)
+            x = x0 * 0.9 + e * 0.1
+            x[:, 0] = 0.0
+        return inv(torch.cat([s, s2], 1))
+
+    for _ in range(3):
+        decide()
+    t0 = time.perf_counter()
+    for _ in range(args.iters):
+        decide()
+    ms = (time.perf_counter() - t0) / args.iters * 1e3
+    print(json.dumps({"torch": torch.__version__, "threads": args.threads, "horizon": h, "dim": args.dim,
+                      "dim_mults": args.dim_mults, "rows": rows, "steps": args.steps, "decision_ms": ms}))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("cmd", choices=["count", "forward", "train-bench"])
+    ap.add_argument("cmd", choices=["count", "forward", "train-bench", "decision-bench"])
     ap.add_argument("--transition-dim", type=int, default=11)
     ap.add_argument("--dim", type=int, default=128)
     ap.add_argument("--dim-mults", default="1,4,8")
@@ -336,6 +380,8 @@ def main():
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--rows", type=int, default=2, help="decision-bench: U-Net rows (2 per episode)")
+    ap.add_argument("--steps", type=int, default=5, help="decision-bench: denoising steps")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model = build(args)
@@ -344,6 +390,9 @@ def main():
         return
     if args.cmd == "train-bench":
         train_bench(model, args)
+        return
+    if args.cmd == "decision-bench":
+        decision_bench(model, args)
         return
     ours = read_safetensors(args.weights)
     mapped = {dd_name(k): v for k, v in ours.items()}
