@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use d3d_mujoco::EnvOptions;
-use d3d_nn::d3d::{read_config, Preset, CONFIG_FILE};
+use d3d_nn::d3d::{read_config, D3dConfig, Preset, CONFIG_FILE};
 use d3d_nn::d3d_train::train_d3d;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -32,8 +32,12 @@ pub struct TrainArgs {
     dataset: PathBuf,
     /// Model size: `paper` (Table II), `cpu` (a CPU-sized model), `tiny` (tests). Default cpu;
     /// on --resume the run's own.
-    #[arg(long, value_enum)]
+    #[arg(long, value_enum, conflicts_with = "config")]
     preset: Option<Preset>,
+    /// A full D3D config (TOML, the layout of a run's config.toml: start from one and edit it)
+    /// instead of a preset; its env must be --env. --steps and --seed override its values.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Training steps (the preset's by default; on --resume, raise it to train longer).
     #[arg(long)]
     steps: Option<usize>,
@@ -81,6 +85,11 @@ fn d3d(a: &TrainArgs) -> Result<()> {
         spec.act_dim
     );
     let resuming = a.resume && a.out.join(CONFIG_FILE).is_file();
+    anyhow::ensure!(
+        !(resuming && a.config.is_some()),
+        "--config: a resumed run keeps the config.toml in --out {}",
+        a.out.display()
+    );
     let cfg = if resuming {
         let mut cfg = read_config(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
         anyhow::ensure!(
@@ -111,8 +120,30 @@ fn d3d(a: &TrainArgs) -> Result<()> {
         }
         cfg
     } else {
-        let mut cfg = a.preset.unwrap_or(Preset::Cpu).config(&spec.id);
-        cfg.seed = a.seed.unwrap_or(0);
+        let mut cfg = match &a.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("--config {}: cannot read", path.display()))?;
+                let cfg: D3dConfig = toml::from_str(&text)
+                    .with_context(|| format!("--config {}: not a D3D config", path.display()))?;
+                anyhow::ensure!(
+                    cfg.env == spec.id,
+                    "--config {}: the config is for {}, not --env {}",
+                    path.display(),
+                    cfg.env,
+                    spec.id
+                );
+                cfg.validate()
+                    .with_context(|| format!("--config {}", path.display()))?;
+                cfg
+            }
+            None => a.preset.unwrap_or(Preset::Cpu).config(&spec.id),
+        };
+        if let Some(s) = a.seed {
+            cfg.seed = s;
+        } else if a.config.is_none() {
+            cfg.seed = 0;
+        }
         if let Some(s) = a.steps {
             cfg.train_steps = s;
         }

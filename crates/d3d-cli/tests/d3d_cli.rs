@@ -136,6 +136,44 @@ fn collect_train_resume_eval() {
         }
     }
 
+    // --config: a run's config.toml, edited, as the starting point of another run
+    let cfg_text = std::fs::read_to_string(run.join("config.toml")).expect("config");
+    let custom = dir.path().join("custom.toml");
+    std::fs::write(&custom, cfg_text.replace("dim = 8", "dim = 16")).expect("write");
+    let run2 = dir.path().join("run2");
+    let with_config = |cfg: &Path, out: &Path| {
+        d3d(&[
+            "train",
+            "--algo",
+            "d3d",
+            "--env",
+            "Hopper-v4",
+            "--dataset",
+            s(&data),
+            "--config",
+            s(cfg),
+            "--steps",
+            "5",
+            "--out",
+            s(out),
+        ])
+    };
+    ok(&with_config(&custom, &run2));
+    let saved = std::fs::read_to_string(run2.join("config.toml")).expect("config");
+    assert!(saved.contains("dim = 16"), "{saved}");
+    let walker = dir.path().join("walker.toml");
+    std::fs::write(&walker, cfg_text.replace("Hopper-v4", "Walker2d-v4")).expect("write");
+    fails(
+        &with_config(&walker, &dir.path().join("run3")),
+        "Walker2d-v4",
+    );
+    let broken = dir.path().join("broken.toml");
+    std::fs::write(&broken, cfg_text.replace("history = 2", "history = 20")).expect("write");
+    fails(
+        &with_config(&broken, &dir.path().join("run4")),
+        "horizon shorter than the history",
+    );
+
     // warm-started DDIM from the CLI, labelled for the figure
     ok(&d3d(&[
         "eval",
