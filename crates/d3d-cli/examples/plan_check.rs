@@ -3,7 +3,7 @@
 //! the history, the mean absolute error (raw units) of the plan against the dataset's states,
 //! beside that of holding the last history state.
 //!
-//!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER]]
+//!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER [GUIDANCE_W]]]
 use d3d_core::planning::Planner;
 use d3d_core::sequence::SequenceData;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
@@ -17,6 +17,9 @@ fn main() -> anyhow::Result<()> {
     let mut model = D3dModel::load(run, tch::Device::Cpu, false)?;
     if let Some(s) = args.get(4) {
         model.cfg.sampler.sampler = s.parse().map_err(anyhow::Error::msg)?;
+    }
+    if let Some(w) = args.get(5) {
+        model.cfg.sampler.guidance = d3d_nn::diffusion::Guidance::Cfg { w: w.parse()? };
     }
     let (h, c) = (model.cfg.horizon, model.cfg.history);
     let seq = SequenceData::new(&ds, h, &model.cfg.returns);
@@ -65,17 +68,18 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     println!("first planned state, per dim (plan, hold): {per_dim:.3?}");
-    println!("pos  plan_mae  hold_mae");
+    println!("pos  plan_mae  hold_mae  plan_vs_previous_true");
     for k in c..h {
-        let (mut e_plan, mut e_hold) = (0.0, 0.0);
+        let (mut e_plan, mut e_hold, mut e_lag) = (0.0, 0.0, 0.0);
         for (pl, tr) in plans.iter().zip(&truth) {
             for j in 0..d {
                 e_plan += (pl[k][j] - tr[k][j]).abs();
                 e_hold += (tr[c - 1][j] - tr[k][j]).abs();
+                e_lag += (pl[k][j] - tr[k - 1][j]).abs();
             }
         }
         let z = (n * d) as f64;
-        println!("{k:>3}  {:>8.4}  {:>8.4}", e_plan / z, e_hold / z);
+        println!("{k:>3}  {:>8.4}  {:>8.4}  {:>8.4}", e_plan / z, e_hold / z, e_lag / z);
     }
     Ok(())
 }

@@ -373,24 +373,27 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
         })?;
         train.insert(name.into(), ms.into());
     }
-    // decisions: cpu preset, the full K-step DDPM, its own DDIM, and warm starts from the
-    // previous plan (DD App. E: DDPM from k0 = 19, 20 steps; DDIM 3 steps from K/2)
+    // decisions, cpu preset: the full K-step DDPM, DDPM warm-started at k0 = 19 (DD App. E:
+    // 20 steps), the preset's DDIM cold, and the preset's own sampler (DDIM warm-started)
     let mut decision = serde_json::Map::new();
     let base = bench_model(Preset::Cpu, &args.env, obs, act, dev)?;
     let k = base.cfg.diffusion_steps;
     let own = base.cfg.sampler.sampler.clone();
-    let mut samplers = vec![(format!("ddpm{k}"), Sampler::Ddpm, None)];
-    if let Sampler::Ddim { steps, eta } = own {
-        samplers.push((format!("ddim{steps}"), Sampler::Ddim { steps, eta }, None));
+    let own_warm = base.cfg.sampler.warm_start;
+    let mut samplers = vec![
+        (format!("ddpm{k}"), Sampler::Ddpm, None),
+        (
+            format!("ddpm{k}_warm20"),
+            Sampler::Ddpm,
+            Some(WarmStartConfig { k0: 19, steps: 20 }),
+        ),
+    ];
+    if let Sampler::Ddim { steps, .. } = own {
+        samplers.push((format!("ddim{steps}"), own.clone(), None));
+        if let Some(w) = own_warm {
+            samplers.push((format!("ddim{steps}_warm{}", w.k0 + 1), own.clone(), own_warm));
+        }
     }
-    let warm_ddpm = WarmStartConfig { k0: 19, steps: 20 };
-    samplers.push((format!("ddpm{k}_warm20"), Sampler::Ddpm, Some(warm_ddpm)));
-    let warm_ddim = WarmStartConfig {
-        k0: k / 2 - 1,
-        steps: 3,
-    };
-    let ddim3 = Sampler::Ddim { steps: 3, eta: 0.0 };
-    samplers.push((format!("ddim3_warm{}", k / 2), ddim3, Some(warm_ddim)));
     let (h, c) = (base.cfg.horizon, base.cfg.history);
     let one = vec![vec![vec![0.1; obs]; c]];
     let ten = vec![vec![vec![0.1; obs]; c]; 10];
@@ -402,7 +405,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     for (name, sampler, warm) in samplers {
         let mut model = bench_model(Preset::Cpu, &args.env, obs, act, dev)?;
         let slow = matches!(sampler, Sampler::Ddpm) && warm.is_none();
-        let is_own = sampler == own && warm.is_none();
+        let is_own = sampler == own && warm == own_warm;
         model.cfg.sampler.sampler = sampler;
         model.cfg.sampler.warm_start = warm;
         let mut p = DiffusionPlanner::new(model);

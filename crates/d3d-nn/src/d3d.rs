@@ -30,6 +30,7 @@ use crate::checkpoint;
 use crate::diffusion::Temperature;
 use crate::diffusion::{
     BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, WarmStart,
+    WarmStartConfig,
 };
 use crate::inverse::{InvDynConfig, InverseDynamics};
 use crate::td3::soft_update;
@@ -47,8 +48,8 @@ pub enum Preset {
     /// no state to plan), 2e6 steps, inverse dynamics 1024 hidden; DDPM over all K steps.
     Paper,
     /// A CPU-sized model: H = 32, C = 8, dim 32 mults (1, 2), K = 100 sampled by DDIM in 5
-    /// steps, 100k steps (≈ 10 ms a decision, 30 train steps/s on one busy core; the reasons
-    /// and measurements are at `Preset::config`).
+    /// steps, warm-started from the previous plan at k0 = 29 (cold: an episode's first plan),
+    /// 150k steps (the reasons and measurements are at `Preset::config`).
     Cpu,
     /// Seconds-long runs for tests: H = 8, C = 2, dim 8, K = 10.
     Tiny,
@@ -105,22 +106,21 @@ impl Preset {
     /// The preset's configuration for `env`.
     ///
     /// `cpu`: H = 32, C = 8, U-Net dim 32 with mults (1, 2) (two levels: 8 residual blocks
-    /// instead of 12), K = 100 sampled with DDIM in 5 steps (η = 0, cold start: the [`Planner`]
-    /// calls carry no env identity to warm-start from), inverse dynamics 256 hidden, batch 32,
-    /// gradient-norm clip 1.0 (a small model at lr 2e-4 is stable without it, the clip guards
-    /// the first steps), EMA from step 2000, 100k steps. Why: one decision (the CFG pair, 2
-    /// rows, 5 U-Net calls + f_φ) must take ≤ 8 ms on 2 threads so that 10 episodes × 1000
-    /// steps evaluate in minutes, and a Hopper model must train in about an hour; a libtorch
-    /// CPU forward of this size is bound by per-op overhead, so levels and sampler steps are
-    /// what cost. H = 32 still covers drop runs of 24 steps past an 8-state history.
-    /// Measured (`bench_cpu_preset` in tests/d3d_model.rs, release, Hopper dims, on a 2-core
-    /// machine with both cores busy with two other training processes, so an upper bound):
-    /// 1 thread: one decision 10.8 ms, a train step 41 ms (10 envs batched: 28 ms per step);
-    /// mults (1, 2, 4) with DDIM 10 took 41 ms / 60 ms, with DDIM 5 21 ms / 61 ms. 2 threads on
-    /// the busy machine were slower (139 ms / 111 ms: the threads wait on each other). Through
-    /// `d3d train --preset cpu` (release, Hopper, same busy machine): 30 steps/s on 1 thread
-    /// (≈ 108k steps an hour), 3.7 steps/s on 2; uncontended cores should roughly halve the
-    /// 1-thread times.
+    /// instead of 12; 270k + 72k parameters at Hopper's dims), K = 100, inverse dynamics 256
+    /// hidden, batch 32, gradient-norm clip 1.0 (guards the first steps), EMA from step 2000,
+    /// 150k steps. Sampling: DDIM (η = 0) in 5 steps, each plan after an episode's first
+    /// warm-started from the previous plan noised to k0 = 29 (DD App. E). Why: one decision
+    /// (the CFG pair, 2 rows, 5 U-Net calls + f_φ) must take ≤ 8 ms so that 10 episodes × 1000
+    /// steps × 15 drop settings evaluate in minutes, and a Hopper model must train in about an
+    /// hour (46 steps/s on one free core here: 150k steps in 55 min); a libtorch CPU forward
+    /// of this size is bound by per-op overhead, so levels and sampler steps are what cost, and
+    /// H = 32 still covers drop runs of 24 steps past an 8-state history (direct estimation
+    /// regenerates beyond). The warm start is what makes the 5-step sampler work: on the
+    /// Hopper medium-expert run at 100k steps (4 episodes, μ = 0), cold DDIM 5 returned 473,
+    /// cold DDIM 20 665, cold DDPM 100 1094, warm DDPM 20 (k0 = 19) 2151, warm DDIM 5 from
+    /// k0 = 19 / 29 / 49: 2338 / 2586 / 2168 (one-step plan errors: `examples/plan_check.rs`
+    /// in d3d-cli). Consecutive cold plans are independent draws, so s_{t+1} jitters from
+    /// plan to plan and f_φ(s_t, s_{t+1}) with it; a warm start keeps the plans consistent.
     pub fn config(self, env: &str) -> D3dConfig {
         let base = D3dConfig {
             env: env.to_string(),
@@ -175,10 +175,11 @@ impl Preset {
                 },
                 sampler: SamplerConfig {
                     sampler: Sampler::Ddim { steps: 5, eta: 0.0 },
+                    warm_start: Some(WarmStartConfig { k0: 29, steps: 5 }),
                     ..SamplerConfig::default()
                 },
                 grad_clip: Some(1.0),
-                train_steps: 100_000,
+                train_steps: 150_000,
                 checkpoint_every: 5000,
                 log_every: 500,
                 ..base
