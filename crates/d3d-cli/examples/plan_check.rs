@@ -79,7 +79,12 @@ fn main() -> anyhow::Result<()> {
             }
         }
         let z = (n * d) as f64;
-        println!("{k:>3}  {:>8.4}  {:>8.4}  {:>8.4}", e_plan / z, e_hold / z, e_lag / z);
+        println!(
+            "{k:>3}  {:>8.4}  {:>8.4}  {:>8.4}",
+            e_plan / z,
+            e_hold / z,
+            e_lag / z
+        );
     }
     Ok(())
 }

@@ -391,7 +391,11 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     if let Sampler::Ddim { steps, .. } = own {
         samplers.push((format!("ddim{steps}"), own.clone(), None));
         if let Some(w) = own_warm {
-            samplers.push((format!("ddim{steps}_warm{}", w.k0 + 1), own.clone(), own_warm));
+            samplers.push((
+                format!("ddim{steps}_warm{}", w.k0 + 1),
+                own.clone(),
+                own_warm,
+            ));
         }
     }
     let (h, c) = (base.cfg.horizon, base.cfg.history);

@@ -29,8 +29,7 @@ use tch::{Device, Kind, Tensor};
 use crate::checkpoint;
 use crate::diffusion::Temperature;
 use crate::diffusion::{
-    BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, WarmStart,
-    WarmStartConfig,
+    BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, WarmStart, WarmStartConfig,
 };
 use crate::inverse::{InvDynConfig, InverseDynamics};
 use crate::td3::soft_update;
