@@ -33,6 +33,10 @@ fn fails(out: &Output, needle: &str) {
     assert!(err.contains(needle), "`{needle}` not in: {err}");
 }
 
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
@@ -113,8 +117,7 @@ fn collect_train_resume_eval() {
         "--json",
         s(&json),
     ]));
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    let v = read_json(&json);
     assert_eq!(v["algo"], "d3d");
     assert_eq!(v["env"], "Hopper-v4");
     let r = v["results"].as_array().expect("results");
@@ -196,8 +199,7 @@ fn collect_train_resume_eval() {
         "--json",
         s(&json),
     ]));
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    let v = read_json(&json);
     assert_eq!(v["sampler"], "ddim:3");
     assert_eq!(v["warm_start"]["k0"], 4);
     assert_eq!(v["label"], "D3D-warm");
