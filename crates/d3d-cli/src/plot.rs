@@ -77,8 +77,13 @@ fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
             .clone()
             .or(r.algo.clone())
             .unwrap_or_else(|| "policy".into());
-        let mut estimations: Vec<&str> = r.results.iter().map(|s| s.estimation.as_str()).collect();
-        estimations.dedup();
+        // each estimation once, in order of first appearance (results run rate by rate)
+        let mut estimations: Vec<&str> = Vec::new();
+        for s in &r.results {
+            if !estimations.contains(&s.estimation.as_str()) {
+                estimations.push(&s.estimation);
+            }
+        }
         let several = estimations.len() > 1;
         for est in estimations {
             let mut points = Vec::new();
@@ -117,6 +122,20 @@ fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
     let title = args.title.clone().unwrap_or_else(|| titles.join(", "));
     Ok((series, title))
 }
+
+/// Line colours, one per method in order (Tableau 10: distinct, colour-blind friendly).
+const COLORS: [(u8, u8, u8); 10] = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+];
 
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
@@ -158,7 +177,8 @@ where
         .draw()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     for (i, s) in series.iter().enumerate() {
-        let color = Palette99::pick(i).to_rgba();
+        let (r, g, b) = COLORS[i % COLORS.len()];
+        let color = RGBColor(r, g, b).to_rgba();
         let upper: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m + c)).collect();
         let mut band: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m - c)).collect();
         band.extend(upper.iter().rev());
@@ -191,7 +211,7 @@ where
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 16))
-        .position(SeriesLabelPosition::LowerLeft)
+        .position(SeriesLabelPosition::UpperRight)
         .draw()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -239,4 +259,44 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         println!("wrote {o}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `d3d eval --run` writes settings rate by rate (iterative, direct, hold at each rate):
+    /// one line per estimation with all its rates, in the order first seen.
+    #[test]
+    fn interleaved_estimations_make_one_series_each() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("r.json");
+        let mut results = Vec::new();
+        for rate in [0.0, 0.4, 0.8] {
+            for est in ["iterative", "direct", "hold"] {
+                results.push(serde_json::json!({
+                    "drop_rate": rate, "estimation": est, "return_mean": 1.0 - rate,
+                    "return_ci95": 0.1, "normalized_mean": 100.0 * (1.0 - rate),
+                    "normalized_ci95": 5.0,
+                }));
+            }
+        }
+        let body = serde_json::json!({"env": "Hopper-v4", "algo": "d3d", "label": "D3D",
+            "dataset": "medium-expert", "results": results});
+        std::fs::write(&path, body.to_string()).expect("write");
+        let args = PlotArgs {
+            results: vec![path],
+            out: vec![],
+            title: None,
+            raw: false,
+        };
+        let (series, title) = load(&args).expect("load");
+        let labels: Vec<&str> = series.iter().map(|s| s.label.as_str()).collect();
+        assert_eq!(labels, ["D3D-iterative", "D3D-direct", "D3D-hold"]);
+        for s in &series {
+            let xs: Vec<f64> = s.points.iter().map(|p| p.0).collect();
+            assert_eq!(xs, [0.0, 0.4, 0.8], "{}", s.label);
+        }
+        assert_eq!(title, "Hopper-v4 — medium-expert");
+    }
 }
