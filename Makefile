@@ -17,15 +17,17 @@ build: deps
 	$(CARGO) build --release --bin d3d
 
 # The GPU build: the same sources against the full torch==2.13.0 (CUDA run-time from its
-# wheels), linked with --no-as-needed so libtorch_cuda stays (tch-rs #980); binary:
-# target/cuda/release/d3d, then `--device cuda` (or auto) on train, eval and bench.
-CUDA_RPATH = -C link-arg=-Wl,-rpath,$$ORIGIN/../../../.deps/mujoco/lib \
-	-C link-arg=-Wl,-rpath,$$ORIGIN/../../../.deps/libtorch-cuda/lib
+# wheels), linked with --no-as-needed so libtorch_cuda stays (tch-rs #980). An explicit
+# --target keeps these flags off the build scripts. Binary:
+# target/cuda/x86_64-unknown-linux-gnu/release/d3d, then `--device cuda` (or auto).
+CUDA_TARGET = x86_64-unknown-linux-gnu
+CUDA_RPATH = -C link-arg=-Wl,-rpath,$$ORIGIN/../../../../.deps/mujoco/lib \
+	-C link-arg=-Wl,-rpath,$$ORIGIN/../../../../.deps/libtorch-cuda/lib
 build-cuda: deps
 	bash scripts/deps.sh cuda
 	LIBTORCH=$(CURDIR)/.deps/libtorch-cuda \
 	RUSTFLAGS='-C link-arg=-Wl,--no-as-needed -C link-arg=-ltorch_cuda $(CUDA_RPATH)' \
-	$(CARGO) build --release --bin d3d --target-dir target/cuda
+	$(CARGO) build --release --bin d3d --target $(CUDA_TARGET) --target-dir target/cuda
 
 test: build test-deps
 	D3D_PYREF=$(CURDIR)/.deps/pyref/bin/python $(CARGO) test --release --workspace

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # `make demo`: D3D under random frame drops on Hopper-v4, end to end, in a few minutes on a
-# laptop CPU (measured: see docs/d3d.md). Steps:
+# laptop CPU (2.3 min with 5 episodes on a busy 2-core VM). Steps:
 #   1. a small medium-expert dataset made with the shipped TD3 policies (d3d collect --mix);
 #   2. the shipped pretrained `cpu`-preset D3D (policies/Hopper-v4/d3d-cpu, trained on our 2M
 #      medium-expert dataset; docs/d3d.md has the command) evaluated at drop rates
@@ -9,12 +9,12 @@
 #   3. a tiny D3D trained for a few hundred steps on the small dataset and evaluated once, to
 #      show that training works;
 #   4. the table (printed, and demo-out/*.json) and the figure demo-out/d3d_vs_drop_rate.{png,svg}.
-# Episodes per setting: $DEMO_EPISODES (default 5; the committed results in docs/ use 10).
+# Episodes per setting: $DEMO_EPISODES (default 10, as the committed results in docs/d3d.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D3D=./target/release/d3d
 OUT=demo-out
-EPISODES=${DEMO_EPISODES:-5}
+EPISODES=${DEMO_EPISODES:-10}
 RATES=0,0.2,0.4,0.6,0.8
 mkdir -p "$OUT"
 SECONDS=0
