@@ -5,10 +5,12 @@
 //! - [`drop`] — the RDMDP frame-drop wrapper of the D3D paper, eq. (1)-(2).
 //! - [`dataset`] — offline datasets in memory, D4RL layout, split into episodes.
 //! - [`scores`] — D4RL normalized scores (d4rl/infos.py reference min/max).
+//! - [`fsx`] — atomic file writes (temp file + rename).
 
 pub mod dataset;
 pub mod drop;
 pub mod env;
+pub mod fsx;
 pub mod eval;
 pub mod planning;
 pub mod scores;

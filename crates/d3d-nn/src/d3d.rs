@@ -718,10 +718,7 @@ impl D3dModel {
         checkpoint::write_tensors(&dir.join(OPTIM_FILE), &self.opt.named())?;
         let meta = dir.join(META_FILE);
         let text = serde_json::to_string(&self.meta).map_err(|e| NnError::file(&meta, e))?;
-        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| NnError::file(dir, e))?;
-        std::io::Write::write_all(&mut tmp, text.as_bytes())
-            .map_err(|e| NnError::file(&meta, e))?;
-        tmp.persist(&meta).map_err(|e| NnError::file(&meta, e))?;
+        d3d_core::fsx::write_atomic(&meta, text.as_bytes()).map_err(|e| NnError::file(&meta, e))?;
         Ok(())
     }
 

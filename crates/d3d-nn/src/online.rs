@@ -105,14 +105,9 @@ pub(crate) fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainErro
     }
 }
 
-/// Writes `text` to `path` through a temp file + rename.
+/// Writes `text` to `path` through a temp file + rename ([`d3d_core::fsx::write_atomic`]).
 pub(crate) fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| run_err(dir, e))?;
-    tmp.write_all(text.as_bytes())
-        .map_err(|e| run_err(path, e))?;
-    tmp.persist(path).map_err(|e| run_err(path, e))?;
-    Ok(())
+    d3d_core::fsx::write_atomic(path, text.as_bytes()).map_err(|e| run_err(path, e))
 }
 
 /// Appends one JSON line.
