@@ -13,11 +13,13 @@
 //! - [`inverse`] — the inverse dynamics a_t = f_φ(s_t, s_{t+1}) of D3D eq. (7).
 //! - [`d3d`] — the D3D model (U-Net + inverse dynamics + EMA, eq. (8)) and its batched planner.
 //! - [`d3d_train`] — offline D3D training into a resumable run folder.
+//! - [`dt`] — Decision Transformer and DeFog (drop-span embedding, frame masking): one module.
 
 pub mod checkpoint;
 pub mod d3d;
 pub mod d3d_train;
 pub mod diffusion;
+pub mod dt;
 pub mod init;
 pub mod inverse;
 pub mod mlp;
