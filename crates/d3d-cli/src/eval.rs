@@ -4,7 +4,8 @@
 //! mean ± CI, observed drop fraction, longest dropped run and the substitution error.
 //! Baseline policies (frozen TD3, random) see the last received observation when a frame is
 //! dropped (`hold`). `--run DIR` evaluates a trained D3D run folder (Algorithm 1) with each
-//! `--estimation` mode (iterative, direct, hold) at each drop rate.
+//! `--estimation` mode (iterative, direct, hold) at each drop rate, or a DT / DeFog run folder
+//! (last received observation; DeFog also sees the drop span).
 
 use std::path::{Path, PathBuf};
 
@@ -18,8 +19,11 @@ use d3d_core::{
 use d3d_mujoco::{EnvOptions, MujocoTask};
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
 use d3d_nn::diffusion::{Sampler, WarmStartConfig};
+use d3d_nn::dt::{DtAgent, DtModel};
 use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::train::Algo;
 
 #[derive(Args)]
 pub struct EnvsArgs {
@@ -182,7 +186,7 @@ pub struct EvalArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// A D3D run folder (from `d3d train --algo d3d`) to evaluate instead of --policy.
+    /// A run folder of `d3d train` (D3D, DT or DeFog) to evaluate instead of --policy.
     #[arg(long, conflicts_with = "policy")]
     run: Option<PathBuf>,
     /// D3D with --run: comma-separated estimation modes, each evaluated at every drop rate.
@@ -377,6 +381,113 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
     Ok(())
 }
 
+/// Which algorithm trained the run folder `dir` (from its config.toml's keys).
+pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
+    let path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{}: cannot read (not a `d3d train` run folder)",
+            path.display()
+        )
+    })?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("{}: not a run config", path.display()))?;
+    if table.contains_key("horizon") && table.contains_key("diffusion_steps") {
+        Ok(Algo::D3d)
+    } else if table.contains_key("context") {
+        Ok(match table.get("drop_span_embedding") {
+            Some(toml::Value::Boolean(true)) => Algo::Defog,
+            _ => Algo::Dt,
+        })
+    } else {
+        anyhow::bail!(
+            "{}: neither a D3D nor a DT/DeFog run config",
+            path.display()
+        )
+    }
+}
+
+/// `d3d eval --run DIR` of a DT / DeFog run: the batched agent sees the last received
+/// observation at a dropped frame (DeFog also the drop span); its return-to-go falls only by
+/// the rewards delivered.
+fn run_dt(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, algo: Algo) -> Result<()> {
+    anyhow::ensure!(
+        args.target_return.is_none() && args.sampler.is_none() && args.warm_start.is_none(),
+        "--target-return/--sampler/--warm-start: D3D's; the {} run in {} conditions on its \
+         config's target_return",
+        algo.name(),
+        dir.display()
+    );
+    let device = crate::train_online::parse_device(&args.device)?;
+    let model =
+        DtModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
+    let env_id = args.env.clone().unwrap_or_else(|| model.cfg.env.clone());
+    anyhow::ensure!(
+        env_id == model.cfg.env,
+        "--run {}: the run is for {}, not --env {env_id}",
+        dir.display(),
+        model.cfg.env
+    );
+    let opts = EnvOptions {
+        use_contact_forces: args.use_contact_forces,
+    };
+    let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
+        .context("--env")?
+        .spec()
+        .clone();
+    anyhow::ensure!(
+        model.meta.obs_dim == spec.obs_dim && model.meta.act_dim == spec.act_dim,
+        "--run {}: the model has {}/{} obs/act dims, {} has {}/{}",
+        dir.display(),
+        model.meta.obs_dim,
+        model.meta.act_dim,
+        spec.id,
+        spec.obs_dim,
+        spec.act_dim
+    );
+    let name = algo.name();
+    let target_return = model.cfg.target_return;
+    let mut agent = DtAgent::new(model);
+    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
+    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
+    let mut results = Vec::new();
+    for model in &models {
+        let rate = model.rate();
+        bar.set_message(format!("{} {name} μ={rate}", spec.id));
+        let mut envs = make_envs(&env_id, &opts, model, args.seed, args.episodes)?;
+        let episodes = run_episodes(&mut envs, &mut agent, &seeds, |running| {
+            bar.inc(running as u64);
+        })?;
+        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
+    }
+    bar.finish_and_clear();
+    println!(
+        "{} — {name} run {}, target return {target_return}, {} episodes per rate, drop model {:?}",
+        spec.id,
+        dir.display(),
+        args.episodes,
+        args.drops.drop_model
+    );
+    print_results(&results);
+    if let Some(path) = &args.json {
+        let body = serde_json::json!({
+            "env": spec.id,
+            "algo": name.to_lowercase(),
+            "label": args.label,
+            "dataset": args.dataset,
+            "run": dir.display().to_string(),
+            "target_return": target_return,
+            "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
+            "seed": args.seed,
+            "episodes": args.episodes,
+            "results": results,
+        });
+        crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
+            .with_context(|| format!("--json {}", path.display()))?;
+    }
+    Ok(())
+}
+
 pub fn run(args: &EvalArgs) -> Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
     d3d_nn::set_threads(args.threads);
@@ -388,7 +499,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         .map(|r| args.drops.model(*r))
         .collect::<Result<Vec<_>>>()?;
     if let Some(dir) = &args.run {
-        return run_d3d(args, dir, models);
+        return match run_kind(dir).with_context(|| format!("--run {}", dir.display()))? {
+            Algo::D3d => run_d3d(args, dir, models),
+            algo => run_dt(args, dir, models, algo),
+        };
     }
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
     let policy_path = resolve_policy(&args.policy, &env_guess);

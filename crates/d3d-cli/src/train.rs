@@ -1,15 +1,20 @@
-//! `d3d train --algo d3d`: offline training of D3D (paper §III-B, eq. (8); d3d-nn `d3d_train`)
-//! on a D4RL-layout dataset into a run folder (config.toml, metrics.jsonl, model.safetensors +
-//! EMA, optimizer state), with a progress bar and `--resume` after a stop. `d3d eval --run DIR`
-//! evaluates the folder under frame drops.
+//! `d3d train --algo d3d|dt|defog`: offline training on a D4RL-layout dataset into a run
+//! folder (config.toml, metrics.jsonl, model.safetensors, optimizer state), with a progress bar
+//! and `--resume` after a stop. D3D: paper §III-B, eq. (8) (d3d-nn `d3d_train`); DT and DeFog
+//! (the paper's transformer baselines): d3d-nn `dt_train`. `d3d eval --run DIR` evaluates any
+//! of these folders under frame drops.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use d3d_core::dataset::Dataset;
+use d3d_core::EnvSpec;
 use d3d_mujoco::EnvOptions;
 use d3d_nn::d3d::{read_config, D3dConfig, Preset, CONFIG_FILE};
 use d3d_nn::d3d_train::train_d3d;
+use d3d_nn::dt::DtConfig;
+use d3d_nn::dt_train::train_dt;
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Offline algorithms `d3d train` knows.
@@ -17,6 +22,23 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub enum Algo {
     /// D3D: diffusion planner over states + inverse dynamics (the paper's method).
     D3d,
+    /// Decision Transformer (Chen et al. 2021; CORL's defaults): sees the last received
+    /// observation when a frame is dropped.
+    Dt,
+    /// DeFog (Hu et al. 2023): DT with a drop-span embedding, trained on randomly dropped
+    /// frames, then fine-tuned with all but the span embedding and the head frozen.
+    Defog,
+}
+
+impl Algo {
+    /// The algorithm's name as the papers write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::D3d => "D3D",
+            Algo::Dt => "DT",
+            Algo::Defog => "DeFog",
+        }
+    }
 }
 
 #[derive(Args)]
@@ -30,15 +52,17 @@ pub struct TrainArgs {
     /// Offline dataset: a D4RL HDF5 file or a Minari dataset folder.
     #[arg(long)]
     dataset: PathBuf,
-    /// Model size: `paper` (Table II), `cpu` (a CPU-sized model), `tiny` (tests). Default cpu;
-    /// on --resume the run's own.
+    /// Model size: `paper` (D3D: Table II; DT: CORL's; DeFog: its reference), `cpu` (sized for
+    /// a CPU), `tiny` (tests). Default cpu; on --resume the run's own.
     #[arg(long, value_enum, conflicts_with = "config")]
     preset: Option<Preset>,
-    /// A full D3D config (TOML, the layout of a run's config.toml: start from one and edit it)
-    /// instead of a preset; its env must be --env. --steps and --seed override its values.
+    /// A full config of the algorithm (TOML, the layout of a run's config.toml: start from one
+    /// and edit it) instead of a preset; its env must be --env. --steps and --seed override
+    /// its values.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Training steps (the preset's by default; on --resume, raise it to train longer).
+    /// Training steps (the preset's by default; on --resume, raise it to train longer). DeFog:
+    /// the masked-training phase; its fine-tuning steps come after.
     #[arg(long)]
     steps: Option<usize>,
     /// Seed of weights, data sampling and diffusion noise (default 0; on --resume the run's).
@@ -59,12 +83,6 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: &TrainArgs) -> Result<()> {
-    match a.algo {
-        Algo::D3d => d3d(a),
-    }
-}
-
-fn d3d(a: &TrainArgs) -> Result<()> {
     let device = crate::train_online::parse_device(&a.device)?;
     d3d_nn::set_threads(a.threads);
     if let Some(s) = a.steps {
@@ -84,39 +102,127 @@ fn d3d(a: &TrainArgs) -> Result<()> {
         spec.obs_dim,
         spec.act_dim
     );
+    if a.out.join(CONFIG_FILE).is_file() {
+        let kind = crate::eval::run_kind(&a.out)?;
+        anyhow::ensure!(
+            kind == a.algo,
+            "--out {}: holds a {} run, not --algo {}",
+            a.out.display(),
+            kind.name(),
+            a.algo.name()
+        );
+    }
+    match a.algo {
+        Algo::D3d => d3d(a, &spec, &ds, device),
+        Algo::Dt | Algo::Defog => dt(a, &spec, &ds, device),
+    }
+}
+
+/// What `d3d train` needs to know of an algorithm's config to resolve it from the flags.
+trait RunConfig: serde::de::DeserializeOwned {
+    /// The algorithm's name in messages.
+    const WHAT: &'static str;
+    fn env(&self) -> &str;
+    fn preset(&self) -> Preset;
+    fn seed(&self) -> u64;
+    fn set_seed(&mut self, seed: u64);
+    fn set_steps(&mut self, steps: usize);
+    /// The saved config of a run folder.
+    fn read_run(dir: &Path) -> Result<Self>;
+    /// A --config file's own checks (validation, the algorithm it makes).
+    fn check(&self, algo: Algo) -> Result<()>;
+}
+
+impl RunConfig for D3dConfig {
+    const WHAT: &'static str = "D3D";
+    fn env(&self) -> &str {
+        &self.env
+    }
+    fn preset(&self) -> Preset {
+        self.preset
+    }
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+    fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+    }
+    fn set_steps(&mut self, steps: usize) {
+        self.train_steps = steps;
+    }
+    fn read_run(dir: &Path) -> Result<Self> {
+        Ok(read_config(dir)?)
+    }
+    fn check(&self, _: Algo) -> Result<()> {
+        Ok(self.validate()?)
+    }
+}
+
+impl RunConfig for DtConfig {
+    const WHAT: &'static str = "DT/DeFog";
+    fn env(&self) -> &str {
+        &self.env
+    }
+    fn preset(&self) -> Preset {
+        self.preset
+    }
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+    fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+    }
+    fn set_steps(&mut self, steps: usize) {
+        self.train_steps = steps;
+    }
+    fn read_run(dir: &Path) -> Result<Self> {
+        Ok(d3d_nn::dt_train::read_config(dir)?)
+    }
+    fn check(&self, algo: Algo) -> Result<()> {
+        anyhow::ensure!(
+            self.drop_span_embedding == (algo == Algo::Defog),
+            "drop_span_embedding = {} does not make a {} model",
+            self.drop_span_embedding,
+            algo.name()
+        );
+        Ok(self.validate()?)
+    }
+}
+
+/// The run's config on --resume (checked against --preset/--seed), else --config or the
+/// preset; then --steps and --seed.
+fn resolve_config<C: RunConfig>(
+    a: &TrainArgs,
+    spec: &EnvSpec,
+    from_preset: impl FnOnce(Preset) -> C,
+) -> Result<C> {
+    let out = a.out.display();
     let resuming = a.resume && a.out.join(CONFIG_FILE).is_file();
     anyhow::ensure!(
         !(resuming && a.config.is_some()),
-        "--config: a resumed run keeps the config.toml in --out {}",
-        a.out.display()
+        "--config: a resumed run keeps the config.toml in --out {out}"
     );
-    let cfg = if resuming {
-        let mut cfg = read_config(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    let mut cfg = if resuming {
+        let cfg = C::read_run(&a.out).with_context(|| format!("--out {out}"))?;
         anyhow::ensure!(
-            cfg.env == spec.id,
-            "--out {}: the run is for {}, not {}",
-            a.out.display(),
-            cfg.env,
+            cfg.env() == spec.id,
+            "--out {out}: the run is for {}, not {}",
+            cfg.env(),
             spec.id
         );
         if let Some(p) = a.preset {
             anyhow::ensure!(
-                p == cfg.preset,
-                "--preset: the run in {} uses {:?}",
-                a.out.display(),
-                cfg.preset
+                p == cfg.preset(),
+                "--preset: the run in {out} uses {:?}",
+                cfg.preset()
             );
         }
         if let Some(s) = a.seed {
             anyhow::ensure!(
-                s == cfg.seed,
-                "--seed: the run in {} uses seed {}",
-                a.out.display(),
-                cfg.seed
+                s == cfg.seed(),
+                "--seed: the run in {out} uses seed {}",
+                cfg.seed()
             );
-        }
-        if let Some(s) = a.steps {
-            cfg.train_steps = s;
         }
         cfg
     } else {
@@ -124,39 +230,52 @@ fn d3d(a: &TrainArgs) -> Result<()> {
             Some(path) => {
                 let text = std::fs::read_to_string(path)
                     .with_context(|| format!("--config {}: cannot read", path.display()))?;
-                let cfg: D3dConfig = toml::from_str(&text)
-                    .with_context(|| format!("--config {}: not a D3D config", path.display()))?;
+                let cfg: C = toml::from_str(&text).with_context(|| {
+                    format!("--config {}: not a {} config", path.display(), C::WHAT)
+                })?;
                 anyhow::ensure!(
-                    cfg.env == spec.id,
+                    cfg.env() == spec.id,
                     "--config {}: the config is for {}, not --env {}",
                     path.display(),
-                    cfg.env,
+                    cfg.env(),
                     spec.id
                 );
-                cfg.validate()
+                cfg.check(a.algo)
                     .with_context(|| format!("--config {}", path.display()))?;
                 cfg
             }
-            None => a.preset.unwrap_or(Preset::Cpu).config(&spec.id),
+            None => from_preset(a.preset.unwrap_or(Preset::Cpu)),
         };
         if let Some(s) = a.seed {
-            cfg.seed = s;
+            cfg.set_seed(s);
         } else if a.config.is_none() {
-            cfg.seed = 0;
-        }
-        if let Some(s) = a.steps {
-            cfg.train_steps = s;
+            cfg.set_seed(0);
         }
         cfg
     };
-    let bar = ProgressBar::new(cfg.train_steps as u64);
+    if let Some(s) = a.steps {
+        cfg.set_steps(s);
+    }
+    Ok(cfg)
+}
+
+/// A training progress bar: `{name} {msg} [bar] pos/len steps, rate, ETA`.
+fn train_bar(name: &str, len: usize) -> Result<ProgressBar> {
+    let bar = ProgressBar::new(len as u64);
     bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} D3D {msg} [{bar:30}] {human_pos}/{human_len} steps, {per_sec}, ETA {eta}",
-        )?
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {name} {{msg}} [{{bar:30}}] {{human_pos}}/{{human_len}} steps, \
+             {{per_sec}}, ETA {{eta}}"
+        ))?
         .progress_chars("=> "),
     );
-    let model = train_d3d(&cfg, &ds, &a.out, a.resume, device, &mut |p| {
+    Ok(bar)
+}
+
+fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
+    let cfg: D3dConfig = resolve_config(a, spec, |p| p.config(&spec.id))?;
+    let bar = train_bar("D3D", cfg.train_steps)?;
+    let model = train_d3d(&cfg, ds, &a.out, a.resume, device, &mut |p| {
         bar.set_position(p.step as u64);
         if p.step.is_multiple_of(50) || p.step == p.total {
             bar.set_message(format!(
@@ -173,6 +292,33 @@ fn d3d(a: &TrainArgs) -> Result<()> {
         cfg.preset,
         cfg.seed,
         model.step(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
+    let defog = a.algo == Algo::Defog;
+    let cfg: DtConfig = resolve_config(a, spec, |p| DtConfig::preset(p, &spec.id, defog))?;
+    let name = a.algo.name();
+    let bar = train_bar(name, cfg.train_steps + cfg.finetune_steps)?;
+    let model = train_dt(&cfg, ds, &a.out, a.resume, device, &mut |p| {
+        bar.set_position(p.step as u64);
+        if p.step.is_multiple_of(50) || p.step == p.total {
+            let phase = if p.finetuning { " fine-tuning" } else { "" };
+            bar.set_message(format!("{}{phase} action loss {:.4}", spec.id, p.loss));
+        }
+    })
+    .with_context(|| format!("--out {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "{} {name} ({:?} preset, seed {}): {} steps ({} + {} fine-tuning) in {}",
+        spec.id,
+        cfg.preset,
+        cfg.seed,
+        model.step(),
+        cfg.train_steps,
+        cfg.finetune_steps,
         a.out.display()
     );
     Ok(())

@@ -26,6 +26,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::checkpoint;
 use crate::diffusion::Temperature;
 use crate::diffusion::{
@@ -396,126 +397,6 @@ pub struct Losses {
     pub inverse: f64,
 }
 
-/// Adam (Kingma & Ba 2015, torch's defaults β = (0.9, 0.999), ε = 1e-8, no weight decay) whose
-/// moments can be saved: `tch::nn::Optimizer` does not expose them.
-struct Adam {
-    /// (name, parameter, m, v), sorted by name.
-    params: Vec<(String, Tensor, Tensor, Tensor)>,
-    t: usize,
-}
-
-const ADAM_B1: f64 = 0.9;
-const ADAM_B2: f64 = 0.999;
-const ADAM_EPS: f64 = 1e-8;
-
-impl Adam {
-    fn new(vs: &VarStore) -> Self {
-        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let params = vars
-            .into_iter()
-            .map(|(n, p)| {
-                let (m, v) = (p.zeros_like(), p.zeros_like());
-                (n, p, m, v)
-            })
-            .collect();
-        Self { params, t: 0 }
-    }
-
-    fn zero_grad(&mut self) {
-        for (_, p, _, _) in &mut self.params {
-            p.zero_grad();
-        }
-    }
-
-    /// One update from the gradients in place, after clipping their global norm to `clip`.
-    fn step(&mut self, lr: f64, clip: Option<f64>) {
-        self.t += 1;
-        let t = self.t as i32;
-        tch::no_grad(|| {
-            let grads: Vec<Option<Tensor>> = self
-                .params
-                .iter()
-                .map(|(_, p, _, _)| {
-                    let g = p.grad();
-                    g.defined().then_some(g)
-                })
-                .collect();
-            let scale = clip.map_or(1.0, |c| {
-                // one host sync for the global norm
-                let sq: Vec<Tensor> = grads
-                    .iter()
-                    .flatten()
-                    .map(|g| g.square().sum(Kind::Float))
-                    .collect();
-                if sq.is_empty() {
-                    return 1.0;
-                }
-                let norm = Tensor::stack(&sq, 0)
-                    .sum(Kind::Float)
-                    .sqrt()
-                    .double_value(&[]);
-                if norm > c {
-                    c / (norm + 1e-6)
-                } else {
-                    1.0
-                }
-            });
-            let bc1 = 1.0 - ADAM_B1.powi(t);
-            let bc2 = 1.0 - ADAM_B2.powi(t);
-            // torch's Adam, p −= (lr/bc1) · m / (√v/√bc2 + ε), in as few passes over memory as
-            // tch's in-place ops allow (it runs over every parameter each step: 60M for the
-            // paper preset): m ← lerp(m, g, 1−β1), v ← lerp(v, g², 1−β2), and
-            // p ← p + m / d with d = (√v + ε√bc2) · (−1 / ((lr/bc1) √bc2)).
-            let step_size = lr / bc1;
-            let sbc2 = bc2.sqrt();
-            for ((_, p, m, v), g) in self.params.iter_mut().zip(grads) {
-                let Some(g) = g else { continue };
-                let g = if scale == 1.0 { g } else { g * scale };
-                let _ = m.lerp_(&g, 1.0 - ADAM_B1);
-                let _ = v.lerp_(&g.square(), 1.0 - ADAM_B2);
-                let mut denom = v.sqrt();
-                let _ = denom
-                    .g_add_scalar_(ADAM_EPS * sbc2)
-                    .g_mul_scalar_(-1.0 / (step_size * sbc2));
-                let _ = p.addcdiv_(m, &denom);
-            }
-        });
-    }
-
-    /// The moments as named tensors (`m.<name>`, `v.<name>`).
-    fn named(&self) -> Vec<(String, Tensor)> {
-        self.params
-            .iter()
-            .flat_map(|(n, _, m, v)| {
-                [
-                    (format!("m.{n}"), m.to_device(Device::Cpu)),
-                    (format!("v.{n}"), v.to_device(Device::Cpu)),
-                ]
-            })
-            .collect()
-    }
-
-    fn load(&mut self, path: &Path, t: usize) -> Result<(), NnError> {
-        let tensors = Tensor::read_safetensors(path)
-            .map_err(|e| NnError::file(path, format!("not a readable safetensors file ({e})")))?;
-        let map: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
-        for (n, _, m, v) in &mut self.params {
-            for (key, dst) in [(format!("m.{n}"), m), (format!("v.{n}"), v)] {
-                let src = map
-                    .get(&key)
-                    .ok_or_else(|| NnError::file(path, format!("missing tensor `{key}`")))?;
-                if src.size() != dst.size() {
-                    return Err(NnError::file(path, format!("tensor `{key}` mis-shaped")));
-                }
-                tch::no_grad(|| dst.copy_(&src.to_device(dst.device())));
-            }
-        }
-        self.t = t;
-        Ok(())
-    }
-}
-
 /// The D3D networks with their EMA copy, optimizer, schedule, normalizer and return scale.
 pub struct D3dModel {
     pub cfg: D3dConfig,
@@ -557,7 +438,7 @@ impl D3dModel {
         let ema_inv = InverseDynamics::new(ema_vs.root() / "inv", obs, act, &cfg.invdyn)?;
         ema_vs.freeze();
         soft_update(&mut ema_vs, &vs, 1.0);
-        let opt = Adam::new(&vs);
+        let opt = Adam::new(&vs, |_, _| false);
         let schedule = BetaSchedule::cosine(cfg.diffusion_steps)?.to_device(device);
         Ok(Self {
             cfg: cfg.clone(),
@@ -630,7 +511,7 @@ impl D3dModel {
         let loss = (&diffusion + &inverse) * 0.5;
         self.opt.zero_grad();
         loss.backward();
-        self.opt.step(self.cfg.lr, self.cfg.grad_clip);
+        self.opt.step(self.cfg.lr, 0.0, self.cfg.grad_clip);
         self.meta.step += 1;
         if self.meta.step.is_multiple_of(self.cfg.ema_every) {
             let tau = if self.meta.step < self.cfg.ema_start {
@@ -926,49 +807,6 @@ impl Planner for DiffusionPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Our Adam (saved moments) takes the same steps as libtorch's own (`tch::nn::Adam`, the
-    /// C++ torch::optim::Adam with torch's defaults), with and without gradient clipping.
-    #[test]
-    fn adam_matches_libtorchs() {
-        use tch::nn::OptimizerConfig;
-        for clip in [None, Some(0.05)] {
-            tch::manual_seed(3);
-            let ours_vs = VarStore::new(Device::Cpu);
-            let a = ours_vs.root().randn("a", &[7, 5], 0.0, 1.0);
-            let b = ours_vs.root().randn("b", &[5], 0.0, 1.0);
-            let mut ref_vs = VarStore::new(Device::Cpu);
-            let ra = ref_vs.root().zeros("a", &[7, 5]);
-            let rb = ref_vs.root().zeros("b", &[5]);
-            ref_vs.copy(&ours_vs).expect("copy");
-            let a0 = a.copy();
-            let mut ours = Adam::new(&ours_vs);
-            let mut theirs = tch::nn::Adam::default().build(&ref_vs, 1e-2).expect("adam");
-            let x = Tensor::randn([11, 7], (Kind::Float, Device::Cpu));
-            let loss = |a: &Tensor, b: &Tensor| (x.matmul(a) + b).tanh().square().sum(Kind::Float);
-            for _ in 0..20 {
-                ours.zero_grad();
-                loss(&a, &b).backward();
-                ours.step(1e-2, clip);
-                theirs.zero_grad();
-                loss(&ra, &rb).backward();
-                if let Some(c) = clip {
-                    theirs.clip_grad_norm(c);
-                }
-                theirs.step();
-            }
-            let gap = f64::max(
-                (&a - &ra).abs().max().double_value(&[]),
-                (&b - &rb).abs().max().double_value(&[]),
-            );
-            assert!(gap < 1e-5, "clip {clip:?}: parameters {gap} apart");
-            let moved = (&a - &a0).abs().max().double_value(&[]);
-            assert!(
-                moved > 0.05,
-                "20 steps of lr 1e-2 moved the parameters by only {moved}"
-            );
-        }
-    }
 
     #[test]
     fn presets_validate_and_bad_values_are_named() {

@@ -3,6 +3,7 @@
 //!
 //! - [`init`] — PyTorch's default layer initialisation (the reference codes are PyTorch).
 //! - [`mlp`] — a plain MLP with parameters named by path (`l0`, `l1`, ...).
+//! - [`adam`] — Adam / AdamW with torch's update whose moments are saved (resume).
 //! - [`checkpoint`] — several VarStores in one safetensors file, written atomically.
 //! - [`replay`] — the transition replay buffer of online agents, saved for resume.
 //! - [`td3`] — TD3 (Fujimoto et al. 2018), the paper's TD3 baseline and d3d's data collector.
@@ -14,12 +15,15 @@
 //! - [`d3d`] — the D3D model (U-Net + inverse dynamics + EMA, eq. (8)) and its batched planner.
 //! - [`d3d_train`] — offline D3D training into a resumable run folder.
 //! - [`dt`] — Decision Transformer and DeFog (drop-span embedding, frame masking): one module.
+//! - [`dt_train`] — offline DT / DeFog training (DeFog: masked training, then fine-tuning).
 
+pub mod adam;
 pub mod checkpoint;
 pub mod d3d;
 pub mod d3d_train;
 pub mod diffusion;
 pub mod dt;
+pub mod dt_train;
 pub mod init;
 pub mod inverse;
 pub mod mlp;
