@@ -219,50 +219,69 @@ mod tests {
         }
     }
 
-    /// With decay on every parameter it is libtorch's AdamW (`tch::nn::AdamW`); decay on `a`
-    /// only leaves `b` on plain Adam's path.
+    /// Our AdamW (saved moments, decay on all parameters) takes the same steps as libtorch's
+    /// own `torch::optim::AdamW` (tch::nn::AdamW), with warmup-changing lr and clipping.
     #[test]
-    fn adamw_matches_libtorchs_and_decays_only_the_flagged() {
-        let wd = 0.1;
-        let (ours_vs, a, b, ref_vs, ra, rb, x) = problem();
-        let mut ours = Adam::new(&ours_vs, |_, _| true);
-        let mut theirs = tch::nn::AdamW {
-            wd,
-            ..Default::default()
+    fn adamw_matches_libtorchs() {
+        for clip in [None, Some(0.05)] {
+            tch::manual_seed(5);
+            let ours_vs = VarStore::new(Device::Cpu);
+            let a = ours_vs.root().randn("a", &[7, 5], 0.0, 1.0);
+            let b = ours_vs.root().randn("b", &[5], 0.0, 1.0);
+            let mut ref_vs = VarStore::new(Device::Cpu);
+            let ra = ref_vs.root().zeros("a", &[7, 5]);
+            let rb = ref_vs.root().zeros("b", &[5]);
+            ref_vs.copy(&ours_vs).expect("copy");
+            let a0 = a.copy();
+            let wd = 0.3;
+            let mut ours = Adam::new(&ours_vs, |_, _| true);
+            let mut theirs = tch::nn::AdamW {
+                wd,
+                ..Default::default()
+            }
+            .build(&ref_vs, 1e-2)
+            .expect("adamw");
+            let x = Tensor::randn([11, 7], (Kind::Float, Device::Cpu));
+            let loss = |a: &Tensor, b: &Tensor| (x.matmul(a) + b).tanh().square().sum(Kind::Float);
+            for i in 0..20 {
+                let lr = 1e-2 * ((i + 1) as f64 / 5.0).min(1.0);
+                ours.zero_grad();
+                loss(&a, &b).backward();
+                ours.step(lr, wd, clip);
+                theirs.set_lr(lr);
+                theirs.zero_grad();
+                loss(&ra, &rb).backward();
+                if let Some(c) = clip {
+                    theirs.clip_grad_norm(c);
+                }
+                theirs.step();
+            }
+            let gap = f64::max(
+                (&a - &ra).abs().max().double_value(&[]),
+                (&b - &rb).abs().max().double_value(&[]),
+            );
+            assert!(gap < 1e-5, "clip {clip:?}: parameters {gap} apart");
+            let moved = (&a - &a0).abs().max().double_value(&[]);
+            assert!(
+                moved > 0.05,
+                "20 steps moved the parameters by only {moved}"
+            );
         }
-        .build(&ref_vs, 1e-2)
-        .expect("adamw");
-        for _ in 0..20 {
-            ours.zero_grad();
-            loss(&x, &a, &b).backward();
-            ours.step(1e-2, wd, None);
-            theirs.zero_grad();
-            loss(&x, &ra, &rb).backward();
-            theirs.step();
-        }
-        let gap = (&a - &ra).abs().max().double_value(&[]);
-        assert!(gap < 1e-5, "adamw: parameters {gap} apart");
+    }
 
-        // a separable loss, so that b's path depends on b alone
-        let sep = |x: &Tensor, a: &Tensor, b: &Tensor| {
-            x.matmul(a).tanh().square().sum(Kind::Float) + (b - 1.0).square().sum(Kind::Float)
-        };
-        let (ours_vs, a, b, plain_vs, pa, pb, x) = problem();
-        let mut ours = Adam::new(&ours_vs, |name, _| name == "a");
-        let mut plain = Adam::new(&plain_vs, |_, _| false);
-        for _ in 0..20 {
-            ours.zero_grad();
-            sep(&x, &a, &b).backward();
-            ours.step(1e-2, wd, None);
-            plain.zero_grad();
-            sep(&x, &pa, &pb).backward();
-            plain.step(1e-2, wd, None);
-        }
-        assert!((&a - &pa).abs().max().double_value(&[]) > 1e-4, "a decayed");
-        assert_eq!(
-            (&b - &pb).abs().max().double_value(&[]),
-            0.0,
-            "b not decayed"
-        );
+    /// Decay only on the flagged parameters: an unflagged one with zero gradient stays put,
+    /// a flagged one shrinks by exactly (1 − lr·wd).
+    #[test]
+    fn decay_applies_to_flagged_parameters_only() {
+        let vs = VarStore::new(Device::Cpu);
+        let w = vs.root().ones("w", &[3]);
+        let e = vs.root().ones("e", &[3]);
+        let mut opt = Adam::new(&vs, |name, _| name == "w");
+        opt.zero_grad();
+        ((&w + &e).sum(Kind::Float) * 0.0).backward();
+        opt.step(0.1, 0.5, None);
+        let (wv, ev) = (w.double_value(&[0]), e.double_value(&[0]));
+        assert!((wv - 0.95).abs() < 1e-6, "decayed {wv}");
+        assert!((ev - 1.0).abs() < 1e-9, "not decayed {ev}");
     }
 }

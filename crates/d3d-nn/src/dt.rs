@@ -173,6 +173,9 @@ const CPU_TRAIN_STEPS: usize = 20_000;
 /// DeFog's fine-tuning steps in the `cpu` preset (DeFog's 10k : 50k ratio).
 const CPU_FINETUNE_STEPS: usize = 4_000;
 
+/// DeFog's fine-tuning steps in the `tiny` preset.
+const TINY_FINETUNE_STEPS: usize = 50;
+
 /// The return DT / DeFog condition on for `env`: CORL's target ([`corl_target_return`]) where
 /// it gives one, else the D4RL expert reference return of the task, else 1000.
 pub fn target_return_for(env: &str) -> f64 {
@@ -213,7 +216,10 @@ impl DtConfig {
                 ..Self::cpu().with_defog()
             },
             (Preset::Tiny, false) => Self::tiny(),
-            (Preset::Tiny, true) => Self::tiny().with_defog(),
+            (Preset::Tiny, true) => Self {
+                finetune_steps: TINY_FINETUNE_STEPS,
+                ..Self::tiny().with_defog()
+            },
         };
         let target_return = if preset == Preset::Tiny {
             base.target_return
@@ -272,7 +278,6 @@ impl DtConfig {
             target_return: 10.0,
             reward_scale: 10.0,
             train_steps: 300,
-            finetune_steps: 50,
             preset: Preset::Tiny,
             log_every: 10,
             checkpoint_every: 100,
@@ -306,6 +311,12 @@ impl DtConfig {
         }
         if !(0.0..1.0).contains(&self.drop_p) {
             return bad(format!("drop_p {} must lie in [0, 1)", self.drop_p));
+        }
+        if self.finetune_steps > 0 && !self.drop_span_embedding {
+            return bad(format!(
+                "finetune_steps {} needs the drop-span embedding (DeFog); DT has none",
+                self.finetune_steps
+            ));
         }
         if self.mask_every < 1 {
             return bad("mask_every must be at least 1".into());
@@ -1347,78 +1358,21 @@ impl Agent for DtAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::nn::OptimizerConfig;
-
-    /// Our AdamW (saved moments, decay on all parameters) takes the same steps as libtorch's
-    /// own `torch::optim::AdamW` (tch::nn::AdamW), with warmup-changing lr and clipping.
-    #[test]
-    fn adamw_matches_libtorchs() {
-        for clip in [None, Some(0.05)] {
-            tch::manual_seed(5);
-            let ours_vs = VarStore::new(Device::Cpu);
-            let a = ours_vs.root().randn("a", &[7, 5], 0.0, 1.0);
-            let b = ours_vs.root().randn("b", &[5], 0.0, 1.0);
-            let mut ref_vs = VarStore::new(Device::Cpu);
-            let ra = ref_vs.root().zeros("a", &[7, 5]);
-            let rb = ref_vs.root().zeros("b", &[5]);
-            ref_vs.copy(&ours_vs).expect("copy");
-            let a0 = a.copy();
-            let wd = 0.3;
-            let mut ours = AdamW::new(&ours_vs, |_, _| true);
-            let mut theirs = tch::nn::AdamW {
-                wd,
-                ..Default::default()
-            }
-            .build(&ref_vs, 1e-2)
-            .expect("adamw");
-            let x = Tensor::randn([11, 7], (Kind::Float, Device::Cpu));
-            let loss = |a: &Tensor, b: &Tensor| (x.matmul(a) + b).tanh().square().sum(Kind::Float);
-            for i in 0..20 {
-                let lr = 1e-2 * ((i + 1) as f64 / 5.0).min(1.0);
-                ours.zero_grad();
-                loss(&a, &b).backward();
-                ours.step(lr, wd, clip);
-                theirs.set_lr(lr);
-                theirs.zero_grad();
-                loss(&ra, &rb).backward();
-                if let Some(c) = clip {
-                    theirs.clip_grad_norm(c);
-                }
-                theirs.step();
-            }
-            let gap = f64::max(
-                (&a - &ra).abs().max().double_value(&[]),
-                (&b - &rb).abs().max().double_value(&[]),
-            );
-            assert!(gap < 1e-5, "clip {clip:?}: parameters {gap} apart");
-            let moved = (&a - &a0).abs().max().double_value(&[]);
-            assert!(
-                moved > 0.05,
-                "20 steps moved the parameters by only {moved}"
-            );
-        }
-    }
-
-    /// Decay only on the flagged parameters: an unflagged one with zero gradient stays put,
-    /// a flagged one shrinks by exactly (1 − lr·wd).
-    #[test]
-    fn decay_applies_to_flagged_parameters_only() {
-        let vs = VarStore::new(Device::Cpu);
-        let w = vs.root().ones("w", &[3]);
-        let e = vs.root().ones("e", &[3]);
-        let mut opt = AdamW::new(&vs, |name, _| name == "w");
-        opt.zero_grad();
-        ((&w + &e).sum(Kind::Float) * 0.0).backward();
-        opt.step(0.1, 0.5, None);
-        let (wv, ev) = (w.double_value(&[0]), e.double_value(&[0]));
-        assert!((wv - 0.95).abs() < 1e-6, "decayed {wv}");
-        assert!((ev - 1.0).abs() < 1e-9, "not decayed {ev}");
-    }
 
     #[test]
     fn configs_validate_and_name_bad_values() {
-        for c in [DtConfig::default(), DtConfig::defog(), DtConfig::tiny()] {
+        let presets = [Preset::Paper, Preset::Cpu, Preset::Tiny]
+            .into_iter()
+            .flat_map(|p| [false, true].map(|defog| DtConfig::preset(p, "Walker2d-v4", defog)));
+        for c in [DtConfig::default(), DtConfig::defog(), DtConfig::tiny()]
+            .into_iter()
+            .chain(presets)
+        {
             c.validate().expect("valid");
+            assert_eq!(
+                c.drop_span_embedding,
+                c.finetune_steps > 0 || c.drop_p > 0.0
+            );
             let text = toml::to_string(&c).expect("toml");
             let back: DtConfig = toml::from_str(&text).expect("parse");
             assert_eq!(back, c);
@@ -1439,6 +1393,14 @@ mod tests {
             .expect_err("p = 1")
             .to_string()
             .contains("drop_p"));
+        let c = DtConfig {
+            finetune_steps: 10,
+            ..DtConfig::tiny()
+        };
+        let e = c.validate().expect_err("DT fine-tuning");
+        assert!(e.to_string().contains("drop-span embedding"), "{e}");
+        let w = DtConfig::preset(Preset::Cpu, "Walker2d-v4", true);
+        assert_eq!((w.env.as_str(), w.target_return), ("Walker2d-v4", 5000.0));
         let cfg = DtConfig::default();
         assert!((cfg.lr_at(0) - 1e-8).abs() < 1e-15);
         assert!((cfg.lr_at(9_999) - 1e-4).abs() < 1e-15);
