@@ -38,20 +38,30 @@ for env in "${envs[@]}"; do
     done
 done
 mv "$rows.new" "$rows"
+# the rows of these envs in the table between the markers of docs/datasets.md are replaced;
+# other envs' rows and the rest of the file are kept
 python3 - "$rows" <<'PY'
 import json, sys
 rows = [l.rstrip("\n").split("\t") for l in open(sys.argv[1]) if l.strip()]
-out = ["# d3d's own datasets", "",
-       "Made by `scripts/datasets.sh` from the shipped TD3 policies (`policies/ENV/`), D4RL layout",
-       "(observations, actions, rewards, terminals, timeouts, next_observations, infos/qpos,",
-       "infos/qvel, metadata). The numbers are `d3d dataset info FILE --env ENV --json`; the files",
-       "are not committed (regenerate with the command; same seed, identical arrays).", "",
-       "| env | level | transitions | episodes | return mean ± std | normalized | collect time | command |",
-       "|---|---|---|---|---|---|---|---|"]
+table = ["| env | level | transitions | episodes | return mean ± std | normalized | collect time | command |",
+         "|---|---|---|---|---|---|---|---|"]
 for env, level, info, cmd, secs in rows:
     d = json.loads(info)
-    out.append(f"| {env} | {level} | {d['transitions']:,} | {d['episodes']:,} | "
-               f"{d['return_mean']:.1f} ± {d['return_std']:.1f} | {d['normalized_score']:.1f} | {secs} s | `{cmd}` |")
-open("docs/datasets.md", "w").write("\n".join(out) + "\n")
-print("\n".join(out))
+    table.append(f"| {env} | {level} | {d['transitions']:,} | {d['episodes']:,} | "
+                 f"{d['return_mean']:.1f} ± {d['return_std']:.1f} | {d['normalized_score']:.1f} | {secs} s | `{cmd}` |")
+begin, end = "<!-- datasets:begin (scripts/datasets.sh) -->", "<!-- datasets:end -->"
+try:
+    doc = open("docs/datasets.md").read()
+except FileNotFoundError:
+    doc = "# d3d's own datasets\n\n" + begin + "\n" + end + "\n"
+if begin not in doc or end not in doc:
+    sys.exit("docs/datasets.md: the table markers are missing; add\n" + begin + "\n" + end)
+head, rest = doc.split(begin, 1)
+old, tail = rest.split(end, 1)
+# rows of envs this run did not make are kept
+made = {r[0] for r in rows}
+kept = [l for l in old.strip().splitlines()[2:] if l.split("|")[1].strip() not in made]
+table = table[:2] + sorted(kept + table[2:], key=lambda l: l.split("|")[1].strip())
+open("docs/datasets.md", "w").write(head + begin + "\n" + "\n".join(table) + "\n" + end + tail)
+print("\n".join(table))
 PY

@@ -13,6 +13,7 @@ mod eval;
 mod out;
 mod plot;
 mod replay;
+mod sweep;
 mod train;
 mod train_online;
 
@@ -60,6 +61,9 @@ enum Command {
     /// Benchmarks (environment steps per second on 1 and 2 threads).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Run an experiment grid from a sweep file (tasks × datasets × algos × seeds under drops):
+    /// resumable, parallel, with tables and figures.
+    Sweep(sweep::SweepArgs),
 }
 
 fn main() -> ExitCode {
@@ -88,6 +92,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train::run(&a),
         Command::TrainOnline(c) => train_online::run(&c),
         Command::Bench(c) => bench::run(&c),
+        Command::Sweep(a) => sweep::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

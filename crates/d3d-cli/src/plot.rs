@@ -1,8 +1,9 @@
 //! `d3d plot RESULTS.json ... --out FILE.png|FILE.svg`: normalized score vs drop rate, one line
 //! per method (algorithm × estimation) with its 95% confidence band, titled by task and dataset —
-//! the layout of the D3D paper's Fig. 4. Reads the JSON `d3d eval` writes.
+//! the layout of the D3D paper's Fig. 4. Reads the JSON `d3d eval` writes; [`write_figure`]
+//! draws in-memory series the same way (`d3d sweep`'s figures).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -51,9 +52,9 @@ struct Setting {
 }
 
 /// One line of the figure: (drop rate, mean, CI half-width) sorted by drop rate.
-struct Series {
-    label: String,
-    points: Vec<(f64, f64, f64)>,
+pub(crate) struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64)>,
 }
 
 fn load(args: &PlotArgs) -> Result<(Vec<Series>, String)> {
@@ -219,45 +220,53 @@ where
 }
 
 pub fn run(args: &PlotArgs) -> Result<()> {
-    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
-        .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType file"))?;
     let (series, title) = load(args)?;
     for out in &args.out {
-        let o = out.display().to_string();
-        let ext = out
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_ascii_lowercase);
-        let dir = out
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(std::path::Path::new("."));
-        std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
-        // draw into a temp file beside the target, then rename
-        let tmp = tempfile::Builder::new()
-            .suffix(&format!(".{}", ext.clone().unwrap_or_default()))
-            .tempfile_in(dir)
-            .with_context(|| format!("--out {o}"))?;
-        let size = (960, 640);
-        match ext.as_deref() {
-            Some("png") => draw(
-                BitMapBackend::new(tmp.path(), size).into_drawing_area(),
-                &series,
-                &title,
-                args.raw,
-            ),
-            Some("svg") => draw(
-                SVGBackend::new(tmp.path(), size).into_drawing_area(),
-                &series,
-                &title,
-                args.raw,
-            ),
-            _ => bail!("--out {o}: the extension must be .png or .svg"),
-        }
-        .with_context(|| format!("--out {o}"))?;
-        tmp.persist(out).with_context(|| format!("--out {o}"))?;
-        println!("wrote {o}");
+        write_figure(&series, &title, args.raw, out)?;
+        println!("wrote {}", out.display());
     }
+    Ok(())
+}
+
+/// Draws `series` into `out` (the extension picks PNG or SVG), written to a temp file beside
+/// it and renamed into place; `raw` labels the y axis "return" instead of "normalized score".
+/// Errors name `--out FILE`.
+pub(crate) fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path) -> Result<()> {
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
+        .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType file"))?;
+    let o = out.display().to_string();
+    let ext = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
+    // draw into a temp file beside the target, then rename
+    let tmp = tempfile::Builder::new()
+        .suffix(&format!(".{}", ext.clone().unwrap_or_default()))
+        .tempfile_in(dir)
+        .with_context(|| format!("--out {o}"))?;
+    let size = (960, 640);
+    match ext.as_deref() {
+        Some("png") => draw(
+            BitMapBackend::new(tmp.path(), size).into_drawing_area(),
+            series,
+            title,
+            raw,
+        ),
+        Some("svg") => draw(
+            SVGBackend::new(tmp.path(), size).into_drawing_area(),
+            series,
+            title,
+            raw,
+        ),
+        _ => bail!("--out {o}: the extension must be .png or .svg"),
+    }
+    .with_context(|| format!("--out {o}"))?;
+    tmp.persist(out).with_context(|| format!("--out {o}"))?;
     Ok(())
 }
 

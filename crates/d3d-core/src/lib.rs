@@ -10,8 +10,8 @@
 pub mod dataset;
 pub mod drop;
 pub mod env;
-pub mod fsx;
 pub mod eval;
+pub mod fsx;
 pub mod planning;
 pub mod scores;
 pub mod sequence;

@@ -1,0 +1,1897 @@
+//! `d3d sweep --config sweeps/NAME.toml`: the paper's experiment grid (D3D §IV-B, Fig. 4-5:
+//! tasks × offline datasets × algorithms × training seeds, each evaluated under random frame
+//! drops at a list of drop rates) run as child processes of this binary, resumable, with a
+//! markdown table, a JSON aggregate and a figure per task and dataset.
+//!
+//! # The sweep file (TOML)
+//! Relative paths (`out`, dataset files, policy files) are relative to the current directory.
+//! ```toml
+//! out = "runs/sweep-fig4"          # required: the folder the cells live in
+//! drop_rates = [0.0, 0.2, 0.4]     # required: drop rates μ, each a number in [0, 1)
+//! seeds = [0, 1, 2]                # required: training seeds (one cell per seed)
+//! episodes = 10                    # optional (10): evaluation episodes per (cell, drop rate)
+//! eval_seed = 0                    # optional (0): seed of the evaluation episodes and drops
+//! jobs = 2                         # optional (number of cores): cells at once; --jobs overrides
+//!
+//! [[tasks]]                        # required, one or more
+//! env = "Hopper-v4"                # required: Gymnasium ID (`d3d envs`)
+//! datasets = { medium-expert = "data/hopper-v4-medium-expert.hdf5" }
+//!                                  # name = D4RL HDF5 file or Minari folder; required when an
+//!                                  # algo trains; the name labels tables, figures and folders
+//! [[algos]]                        # required, one or more
+//! label = "D3D"                    # required: the method's name (rows, legends, folders)
+//! algo = "d3d"                     # required: d3d | dt | defog (trained offline on each
+//!                                  # dataset) | td3 (a frozen online policy, evaluated only)
+//! preset = "cpu"                   # d3d/dt/defog, required: paper | cpu | tiny
+//! steps = 150000                   # d3d/dt/defog, optional: training steps (the preset's;
+//!                                  # DeFog: the masked phase, its fine-tuning follows)
+//! estimation = ["iterative", "direct"]  # d3d only, optional: how D3D fills a dropped frame
+//!                                  # (default all three: iterative, direct, hold)
+//! policy = "expert"                # td3 only, required: expert | medium (policies/ENV/) or a
+//!                                  # policy file
+//! runs = { "Hopper-v4/medium-expert" = "policies/Hopper-v4/d3d-cpu" }
+//!                                  # d3d/dt/defog, optional, instead of preset/steps: runs
+//!                                  # trained already, "ENV/DATASET" = run folder; each is
+//!                                  # evaluated (one cell, whatever the seeds), none trained
+//! ```
+//! Unknown keys, a missing required key, a dataset or policy file that is not there, a drop
+//! rate that is not a number or is outside [0, 1), duplicate labels, envs, seeds or rates are
+//! errors naming the file and the key (one line, exit 2), found before anything runs.
+//!
+//! # Cells
+//! A cell is (task, dataset, algo, seed), in `<out>/<env>/<dataset>/<label>/seed<S>/`: `run/`
+//! (the `d3d train` run folder), `results.json` (`d3d eval --json`), `train.log` and
+//! `eval.log` (the children's stdout and stderr, appended, one `# ...` header line per
+//! attempt). A `td3` algo is not trained and does not depend on the dataset or the training
+//! seed, so it is one cell per task, `<out>/<env>/<label>/results.json` (with `eval.log`),
+//! shown in every dataset's table and figure of that task (the paper: "TD3 [is an] online
+//! algorithm, so [its] performance does not change with the dataset in the same task"). An
+//! algo with `runs` is evaluated only too: one cell per listed (env, dataset),
+//! `<out>/<env>/<dataset>/<label>/pretrained/` (`results.json`, `eval.log`), evaluating the
+//! given run folder (never written to); it counts as one seed.
+//! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
+//! datasets and algos of the first seed before any of the second), so the tables fill in early.
+//!
+//! Each cell runs as child processes of this executable, with `--threads 1`:
+//! `d3d train --algo A --env ENV --dataset FILE --preset P [--steps N] --seed S --out CELL/run
+//! --threads 1 [--resume]` (`--resume` when `CELL/run/config.toml` exists), then `d3d eval
+//! --run CELL/run --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --dataset NAME
+//! --json CELL/results.json --threads 1` (`--estimation ..` for d3d); a td3 cell is `d3d eval
+//! --env ENV --policy P --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --json ..`.
+//!
+//! # Resuming
+//! A cell is done when its `results.json` parses and holds every (drop rate, estimation) of
+//! the sweep with its episode count and eval seed (`d3d eval --json` writes atomically); done
+//! cells are skipped (a line on stdout and a `skip` event). Any other cell is run again: a
+//! trained one with `--resume`, which continues from the run's last checkpoint (or returns at
+//! once when training had finished), then evaluated. Children get `PR_SET_PDEATHSIG`
+//! (SIGKILL) on Linux, so a killed sweep leaves no orphan trainers behind. Every event is a
+//! JSON line in `<out>/sweep.jsonl`: `sweep` (the start: cells, jobs, pid), `skip`, `start`
+//! (one per child process: `phase` train or eval, `pid`, `resume`), `wait_memory`, `done`
+//! (`seconds` of the cell), `failed` (`phase`, `seconds`, `error`: the log's last error line).
+//!
+//! # Parallel cells and memory
+//! Up to `jobs` cells run at once, and a cell starts only when its estimated peak memory fits:
+//! estimate + Σ over running cells of (their estimate − their current RSS) ≤ MemAvailable
+//! (/proc/meminfo); otherwise it waits for a running cell to end. A cell that does not fit when
+//! nothing else runs is started anyway, with a warning. The estimate ([`mem_estimate`]) is
+//! 1.25 × (libtorch runtime 170 MiB + 2 × the dataset's size on disk + the (algo, preset)
+//! model's training footprint, [`Cost::model_mib`]); the numbers are peak RSS measured with
+//! `/usr/bin/time -v d3d train ...` (2-core VM): `--preset tiny` on a 0.4 MB dataset 167 MB,
+//! on a 40 MB one 233 MB (the factor 2), d3d `cpu` 248 MB, d3d `paper` 1.74 GB (others: [`cost`]).
+//!
+//! # `--dry-run`
+//! Prints every cell with its status (done; partial, with the step of the run's last
+//! checkpoint; to do), its estimated time and memory, and the sweep's estimated time:
+//! Σ cell times / jobs (at least the longest cell). A cell's time is (steps left) / steps per
+//! second + (drop rates × estimations × the env's episode limit) × decision ms of a batch of
+//! `episodes` episodes + 1 s per child process (start-up and dataset load), from the table in
+//! [`cost`]: one libtorch thread on the 2-core VM d3d is developed on, each entry with its
+//! source; the entries not measured yet (defog `paper`, dt/defog `tiny`) are placeholders,
+//! marked `*` in the listing. The eval part is an upper bound (episodes that fall end before
+//! the limit). Total steps come from the run's config.toml, else from the preset.
+//!
+//! # Results
+//! After the cells (also when all were skipped, and when some failed): `<out>/results.md`, one
+//! table per task and dataset, rows = methods (the label, `LABEL-ESTIMATION` for each of D3D's
+//! estimations), columns = drop rates, entries = D4RL normalized score (raw return where the
+//! task has no reference scores), mean over the seeds of each seed's mean ± the 95% Student t
+//! CI over seeds, and the seeds done; a method with a single seed done (td3 always) shows the
+//! CI over its episodes instead, marked "(1 seed: CI over episodes)". One figure per task and
+//! dataset, `<out>/fig-<env>-<dataset>.png` and `.svg` (the layout of `d3d plot`), and the
+//! aggregate as `<out>/results.json`. A failed cell does not stop the others: the sweep
+//! reports each failed cell and its log's last error line at the end and exits 2.
+
+use std::collections::VecDeque;
+use std::ffi::OsString;
+use std::fmt::Display;
+use std::fs::OpenOptions;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{anyhow, Context, Result};
+use clap::Args;
+use d3d_core::mean_ci;
+use d3d_nn::d3d::Preset;
+use d3d_nn::dt::DtConfig;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::plot::{write_figure, Series};
+
+#[derive(Args)]
+pub struct SweepArgs {
+    /// The sweep file (TOML: tasks, datasets, algos, seeds, drop rates; see sweeps/*.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Print every cell with its status (done / partial / to do) and the estimated time; run
+    /// nothing.
+    #[arg(long)]
+    dry_run: bool,
+    /// Cells at once (default: the sweep file's `jobs`, else the number of cores).
+    #[arg(long)]
+    jobs: Option<usize>,
+}
+
+/// The algorithms a sweep runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+enum Algo {
+    /// D3D (trained offline; evaluated with each `estimation`).
+    D3d,
+    /// Decision Transformer (trained offline; holds the last observation).
+    Dt,
+    /// DeFog (trained offline; holds the last observation).
+    Defog,
+    /// A frozen TD3 policy (trained online beforehand): evaluated only.
+    Td3,
+}
+
+impl Algo {
+    fn name(self) -> &'static str {
+        match self {
+            Algo::D3d => "d3d",
+            Algo::Dt => "dt",
+            Algo::Defog => "defog",
+            Algo::Td3 => "td3",
+        }
+    }
+
+    /// Trained offline on a dataset (one cell per dataset and seed); td3 is evaluated only.
+    fn trained(self) -> bool {
+        self != Algo::Td3
+    }
+}
+
+/// The `--preset` value of a model preset.
+fn preset_name(p: Preset) -> &'static str {
+    match p {
+        Preset::Paper => "paper",
+        Preset::Cpu => "cpu",
+        Preset::Tiny => "tiny",
+    }
+}
+
+/// D3D's estimation modes (`d3d eval --estimation`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum Estimation {
+    Iterative,
+    Direct,
+    Hold,
+}
+
+impl Estimation {
+    fn name(self) -> &'static str {
+        match self {
+            Estimation::Iterative => "iterative",
+            Estimation::Direct => "direct",
+            Estimation::Hold => "hold",
+        }
+    }
+}
+
+/// A named offline dataset of a task.
+struct DatasetRef {
+    name: String,
+    path: PathBuf,
+    /// Size on disk (a Minari folder: its files together).
+    bytes: u64,
+}
+
+struct Task {
+    env: String,
+    /// In name order.
+    datasets: Vec<DatasetRef>,
+    /// Steps per episode at most (the env's time limit).
+    max_episode_steps: usize,
+}
+
+struct AlgoSpec {
+    label: String,
+    algo: Algo,
+    /// Trained algos only.
+    preset: Option<Preset>,
+    steps: Option<usize>,
+    /// d3d: the `estimation` list; the others hold the last observation.
+    estimation: Vec<Estimation>,
+    /// td3 only.
+    policy: Option<String>,
+    /// Trained algos: already-trained run folders to evaluate instead of training, per
+    /// (env, dataset name); such an algo has no other cells.
+    runs: Option<Vec<PretrainedRun>>,
+}
+
+/// One entry of an algo's `runs` table.
+struct PretrainedRun {
+    env: String,
+    dataset: String,
+    dir: PathBuf,
+}
+
+impl AlgoSpec {
+    /// Trains its cells (a trained algo without `runs`).
+    fn trains(&self) -> bool {
+        self.algo.trained() && self.runs.is_none()
+    }
+
+    /// The row name of an estimation: `LABEL-ESTIMATION` for D3D, the label for the others.
+    fn method(&self, est: Estimation) -> String {
+        match self.algo {
+            Algo::D3d => format!("{}-{}", self.label, est.name()),
+            _ => self.label.clone(),
+        }
+    }
+}
+
+/// A validated sweep file.
+struct Sweep {
+    file: String,
+    out: PathBuf,
+    drop_rates: Vec<f64>,
+    seeds: Vec<u64>,
+    episodes: usize,
+    eval_seed: u64,
+    jobs: Option<usize>,
+    tasks: Vec<Task>,
+    algos: Vec<AlgoSpec>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading the sweep file
+
+/// One TOML table of the sweep file and its dotted key path (for errors naming the key).
+struct Keys<'a> {
+    file: &'a str,
+    at: String,
+    table: &'a toml::Table,
+}
+
+impl<'a> Keys<'a> {
+    fn name(&self, key: &str) -> String {
+        if self.at.is_empty() {
+            key.to_string()
+        } else {
+            format!("{}.{key}", self.at)
+        }
+    }
+
+    fn error(&self, key: &str, msg: impl Display) -> anyhow::Error {
+        anyhow!("sweep file {}: key `{}`: {msg}", self.file, self.name(key))
+    }
+
+    fn get<T: DeserializeOwned>(&self, key: &str) -> Result<Option<T>> {
+        self.table
+            .get(key)
+            .map(|v| {
+                v.clone()
+                    .try_into::<T>()
+                    .map_err(|e| self.error(key, e.message()))
+            })
+            .transpose()
+    }
+
+    fn need<T: DeserializeOwned>(&self, key: &str) -> Result<T> {
+        self.get(key)?.ok_or_else(|| self.error(key, "missing"))
+    }
+
+    fn has(&self, key: &str) -> bool {
+        self.table.contains_key(key)
+    }
+
+    /// Errors on the first key not in `allowed`.
+    fn allow(&self, allowed: &[&str]) -> Result<()> {
+        match self.table.keys().find(|k| !allowed.contains(&k.as_str())) {
+            Some(k) => Err(self.error(k, format!("unknown key (known: {})", allowed.join(", ")))),
+            None => Ok(()),
+        }
+    }
+
+    /// A required, non-empty array of tables (`[[key]]`).
+    fn tables(&self, key: &str) -> Result<Vec<Keys<'a>>> {
+        let v = self
+            .table
+            .get(key)
+            .ok_or_else(|| self.error(key, "missing"))?;
+        let arr = v
+            .as_array()
+            .ok_or_else(|| self.error(key, "must be an array of tables ([[...]])"))?;
+        if arr.is_empty() {
+            return Err(self.error(key, "must not be empty"));
+        }
+        arr.iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let at = format!("{}[{i}]", self.name(key));
+                v.as_table()
+                    .map(|table| Keys {
+                        file: self.file,
+                        at: at.clone(),
+                        table,
+                    })
+                    .ok_or_else(|| anyhow!("sweep file {}: key `{at}`: must be a table", self.file))
+            })
+            .collect()
+    }
+}
+
+/// A name that is safe as a folder name: letters, digits, `-`, `_`, `.`, `+`, not starting
+/// with `.`.
+fn check_name(keys: &Keys, key: &str, name: &str) -> Result<()> {
+    let ok = !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_.+".contains(c));
+    if ok {
+        Ok(())
+    } else {
+        Err(keys.error(
+            key,
+            format!("`{name}`: use letters, digits, -, _, ., + (it names a folder)"),
+        ))
+    }
+}
+
+/// Bytes of a file, or of the files under a folder.
+fn disk_size(path: &Path) -> u64 {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return 0;
+    };
+    if meta.is_file() {
+        return meta.len();
+    }
+    std::fs::read_dir(path)
+        .map(|rd| rd.flatten().map(|e| disk_size(&e.path())).sum())
+        .unwrap_or(0)
+}
+
+fn parse(path: &Path) -> Result<Sweep> {
+    let file = path.display().to_string();
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("sweep file {file}: cannot read"))?;
+    let root: toml::Table = toml::from_str(&text).map_err(|e| {
+        let line = e
+            .span()
+            .map(|s| format!("line {}: ", text[..s.start].matches('\n').count() + 1))
+            .unwrap_or_default();
+        anyhow!("sweep file {file}: {line}{}", e.message())
+    })?;
+    let top = Keys {
+        file: &file,
+        at: String::new(),
+        table: &root,
+    };
+    top.allow(&[
+        "out",
+        "drop_rates",
+        "seeds",
+        "episodes",
+        "eval_seed",
+        "jobs",
+        "tasks",
+        "algos",
+    ])?;
+    let out: String = top.need("out")?;
+    if out.is_empty() {
+        return Err(top.error("out", "must not be empty"));
+    }
+    let rates: Vec<toml::Value> = top.need("drop_rates")?;
+    if rates.is_empty() {
+        return Err(top.error("drop_rates", "must not be empty"));
+    }
+    let mut drop_rates: Vec<f64> = Vec::new();
+    for (i, v) in rates.into_iter().enumerate() {
+        let key = format!("drop_rates[{i}]");
+        let r: f64 = v.try_into().map_err(|e| top.error(&key, e.message()))?;
+        if !(r.is_finite() && (0.0..1.0).contains(&r)) {
+            return Err(top.error(&key, format!("{r} is outside [0, 1)")));
+        }
+        if drop_rates.contains(&r) {
+            return Err(top.error(&key, format!("{r} is listed twice")));
+        }
+        drop_rates.push(r);
+    }
+    let seeds: Vec<u64> = top.need("seeds")?;
+    if seeds.is_empty() {
+        return Err(top.error("seeds", "must not be empty"));
+    }
+    if let Some(s) = seeds
+        .iter()
+        .enumerate()
+        .find(|(i, s)| seeds[..*i].contains(s))
+    {
+        return Err(top.error("seeds", format!("{} is listed twice", s.1)));
+    }
+    let episodes: usize = top.get("episodes")?.unwrap_or(10);
+    if episodes == 0 {
+        return Err(top.error("episodes", "must be at least 1"));
+    }
+    let eval_seed: u64 = top.get("eval_seed")?.unwrap_or(0);
+    let jobs: Option<usize> = top.get("jobs")?;
+    if jobs == Some(0) {
+        return Err(top.error("jobs", "must be at least 1"));
+    }
+
+    let mut algos: Vec<AlgoSpec> = Vec::new();
+    let algo_keys = top.tables("algos")?;
+    for a in &algo_keys {
+        a.allow(&[
+            "label",
+            "algo",
+            "preset",
+            "steps",
+            "estimation",
+            "policy",
+            "runs",
+        ])?;
+        let label: String = a.need("label")?;
+        check_name(a, "label", &label)?;
+        if algos.iter().any(|o| o.label == label) {
+            return Err(a.error("label", format!("`{label}` is used twice")));
+        }
+        let algo: Algo = a.need("algo")?;
+        let spec = if algo.trained() {
+            if a.has("policy") {
+                return Err(a.error("policy", "only for algo = \"td3\""));
+            }
+            let runs = match a.table.get("runs") {
+                None => None,
+                Some(v) => Some(pretrained_runs(a, v, algo)?),
+            };
+            if runs.is_some() {
+                for key in ["preset", "steps"] {
+                    if a.has(key) {
+                        return Err(a.error(key, "not with `runs` (the runs are trained already)"));
+                    }
+                }
+            }
+            let preset: Option<Preset> = if runs.is_some() {
+                None
+            } else {
+                Some(a.need("preset")?)
+            };
+            let steps: Option<usize> = a.get("steps")?;
+            if steps == Some(0) {
+                return Err(a.error("steps", "must be at least 1"));
+            }
+            let estimation = if algo == Algo::D3d {
+                let e: Vec<Estimation> = a.get("estimation")?.unwrap_or_else(|| {
+                    vec![Estimation::Iterative, Estimation::Direct, Estimation::Hold]
+                });
+                if e.is_empty() {
+                    return Err(a.error("estimation", "must not be empty"));
+                }
+                if e.iter().enumerate().any(|(i, x)| e[..i].contains(x)) {
+                    return Err(a.error("estimation", "lists a mode twice"));
+                }
+                e
+            } else {
+                if a.has("estimation") {
+                    return Err(a.error(
+                        "estimation",
+                        "only for algo = \"d3d\" (dt and defog hold the last observation)",
+                    ));
+                }
+                vec![Estimation::Hold]
+            };
+            AlgoSpec {
+                label,
+                algo,
+                preset,
+                steps,
+                estimation,
+                policy: None,
+                runs,
+            }
+        } else {
+            for key in ["preset", "steps", "estimation", "runs"] {
+                if a.has(key) {
+                    return Err(
+                        a.error(key, "not for algo = \"td3\" (a frozen policy, not trained)")
+                    );
+                }
+            }
+            AlgoSpec {
+                label,
+                algo,
+                preset: None,
+                steps: None,
+                estimation: vec![Estimation::Hold],
+                policy: Some(a.need("policy")?),
+                runs: None,
+            }
+        };
+        algos.push(spec);
+    }
+    let trains = algos.iter().any(|a| a.algo.trained());
+
+    let mut tasks: Vec<Task> = Vec::new();
+    for t in top.tables("tasks")? {
+        t.allow(&["env", "datasets"])?;
+        let env: String = t.need("env")?;
+        if !d3d_mujoco::env_ids().any(|id| id == env) {
+            return Err(t.error("env", format!("unknown env `{env}` (see `d3d envs`)")));
+        }
+        if tasks.iter().any(|o| o.env == env) {
+            return Err(t.error("env", format!("`{env}` is listed twice")));
+        }
+        let spec = d3d_mujoco::make(&env, &d3d_mujoco::EnvOptions::default())
+            .map_err(|e| t.error("env", e))?
+            .spec()
+            .clone();
+        let mut datasets = Vec::new();
+        match t.table.get("datasets") {
+            None if trains => {
+                return Err(t.error("datasets", "missing (an algo trains on the datasets)"))
+            }
+            None => {}
+            Some(v) => {
+                let table = v
+                    .as_table()
+                    .ok_or_else(|| t.error("datasets", "must be a table of name = \"path\""))?;
+                let d = Keys {
+                    file: &file,
+                    at: t.name("datasets"),
+                    table,
+                };
+                if trains && table.is_empty() {
+                    return Err(t.error("datasets", "must not be empty"));
+                }
+                for name in table.keys() {
+                    check_name(&d, name, name)?;
+                    let path: PathBuf = d.need::<String>(name)?.into();
+                    if !path.exists() {
+                        return Err(d.error(name, format!("{}: no such file", path.display())));
+                    }
+                    datasets.push(DatasetRef {
+                        name: name.clone(),
+                        bytes: disk_size(&path),
+                        path,
+                    });
+                }
+            }
+        }
+        tasks.push(Task {
+            env,
+            datasets,
+            max_episode_steps: spec.max_episode_steps,
+        });
+    }
+
+    // pretrained runs: each names a task and one of its datasets, and was made for that env
+    for (a, keys) in algos.iter().zip(&algo_keys) {
+        for r in a.runs.iter().flatten() {
+            let key = format!("runs.\"{}/{}\"", r.env, r.dataset);
+            let Some(task) = tasks.iter().find(|t| t.env == r.env) else {
+                return Err(keys.error(&key, format!("{} is not a task of the sweep", r.env)));
+            };
+            if !task.datasets.iter().any(|d| d.name == r.dataset) {
+                return Err(
+                    keys.error(&key, format!("{} is not a dataset of {}", r.dataset, r.env))
+                );
+            }
+            let run_env = std::fs::read_to_string(r.dir.join("config.toml"))
+                .ok()
+                .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
+                .and_then(|t| t.get("env").and_then(|e| e.as_str().map(String::from)));
+            if run_env.as_deref() != Some(r.env.as_str()) {
+                return Err(keys.error(
+                    &key,
+                    format!(
+                        "{}: a run for {}, not {}",
+                        r.dir.display(),
+                        run_env.as_deref().unwrap_or("an unknown env"),
+                        r.env
+                    ),
+                ));
+            }
+        }
+    }
+
+    // evaluation-only cells: the policy exists for each task, the folder is not a dataset's
+    for (a, keys) in algos.iter().zip(&algo_keys) {
+        let Some(policy) = &a.policy else { continue };
+        for task in &tasks {
+            if task.datasets.iter().any(|d| d.name == a.label) {
+                return Err(keys.error(
+                    "label",
+                    format!(
+                        "`{}` is also a dataset of {} (both name a folder)",
+                        a.label, task.env
+                    ),
+                ));
+            }
+            if let Some(p) = crate::eval::resolve_policy(policy, &task.env) {
+                if !p.is_file() {
+                    return Err(keys.error(
+                        "policy",
+                        format!("{}: no such file (for {})", p.display(), task.env),
+                    ));
+                }
+            }
+        }
+    }
+
+    Ok(Sweep {
+        file,
+        out: PathBuf::from(out),
+        drop_rates,
+        seeds,
+        episodes,
+        eval_seed,
+        jobs,
+        tasks,
+        algos,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cells and their status
+
+struct Cell {
+    /// `<env>/<dataset>/<label>/seed<S>`, `<env>/<label>` for a frozen policy, or
+    /// `<env>/<dataset>/<label>/pretrained` for a run given in `runs`.
+    name: String,
+    dir: PathBuf,
+    /// A pretrained run's folder (`runs`); else `dir/run`.
+    run: Option<PathBuf>,
+    task: usize,
+    /// Trained cells only.
+    dataset: Option<usize>,
+    algo: usize,
+    seed: Option<u64>,
+}
+
+impl Cell {
+    fn run_dir(&self) -> PathBuf {
+        self.run.clone().unwrap_or_else(|| self.dir.join("run"))
+    }
+
+    fn results(&self) -> PathBuf {
+        self.dir.join("results.json")
+    }
+}
+
+/// The cells in run order: evaluation-only first, then seed by seed.
+fn cells(sw: &Sweep) -> Vec<Cell> {
+    let mut cells = Vec::new();
+    for (ti, t) in sw.tasks.iter().enumerate() {
+        for (ai, a) in sw.algos.iter().enumerate() {
+            if !a.algo.trained() {
+                let name = format!("{}/{}", t.env, a.label);
+                cells.push(Cell {
+                    dir: sw.out.join(&name),
+                    name,
+                    run: None,
+                    task: ti,
+                    dataset: None,
+                    algo: ai,
+                    seed: None,
+                });
+            }
+            for r in a.runs.iter().flatten().filter(|r| r.env == t.env) {
+                let Some(di) = t.datasets.iter().position(|d| d.name == r.dataset) else {
+                    continue;
+                };
+                let name = format!("{}/{}/{}/pretrained", t.env, r.dataset, a.label);
+                cells.push(Cell {
+                    dir: sw.out.join(&name),
+                    name,
+                    run: Some(r.dir.clone()),
+                    task: ti,
+                    dataset: Some(di),
+                    algo: ai,
+                    seed: None,
+                });
+            }
+        }
+    }
+    for &seed in &sw.seeds {
+        for (ti, t) in sw.tasks.iter().enumerate() {
+            for (di, d) in t.datasets.iter().enumerate() {
+                for (ai, a) in sw.algos.iter().enumerate() {
+                    if a.trains() {
+                        let name = format!("{}/{}/{}/seed{seed}", t.env, d.name, a.label);
+                        cells.push(Cell {
+                            dir: sw.out.join(&name),
+                            name,
+                            run: None,
+                            task: ti,
+                            dataset: Some(di),
+                            algo: ai,
+                            seed: Some(seed),
+                        });
+                    }
+                }
+            }
+        }
+    }
+    cells
+}
+
+/// The parts of a `d3d eval --json` file the sweep reads.
+#[derive(Deserialize)]
+struct EvalFile {
+    /// Episodes per setting.
+    #[serde(default)]
+    episodes: Option<usize>,
+    #[serde(default)]
+    seed: Option<u64>,
+    results: Vec<EvalSetting>,
+}
+
+#[derive(Deserialize)]
+struct EvalSetting {
+    drop_rate: f64,
+    estimation: String,
+    return_mean: f64,
+    return_ci95: Option<f64>,
+    normalized_mean: Option<f64>,
+    normalized_ci95: Option<f64>,
+}
+
+fn read_results(path: &Path) -> Option<EvalFile> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+impl EvalFile {
+    fn setting(&self, rate: f64, est: Estimation) -> Option<&EvalSetting> {
+        self.results
+            .iter()
+            .find(|s| (s.drop_rate - rate).abs() < 1e-9 && s.estimation == est.name())
+    }
+
+    /// Holds every (drop rate, estimation) of the sweep, with its episodes and eval seed.
+    fn covers(&self, sw: &Sweep, algo: &AlgoSpec) -> bool {
+        self.episodes.is_none_or(|e| e == sw.episodes)
+            && self.seed.is_none_or(|s| s == sw.eval_seed)
+            && sw.drop_rates.iter().all(|&r| {
+                algo.estimation
+                    .iter()
+                    .all(|&e| self.setting(r, e).is_some())
+            })
+    }
+}
+
+enum Status {
+    Done,
+    /// A run folder exists (its last checkpoint's step), or a results.json that does not cover
+    /// the sweep's settings.
+    Partial {
+        step: Option<usize>,
+        stale_results: bool,
+    },
+    Todo,
+}
+
+fn status(sw: &Sweep, cell: &Cell) -> Status {
+    let algo = &sw.algos[cell.algo];
+    let mut stale_results = false;
+    if let Some(r) = read_results(&cell.results()) {
+        if r.covers(sw, algo) {
+            return Status::Done;
+        }
+        stale_results = true;
+    }
+    if algo.trains() && cell.run_dir().join("config.toml").is_file() {
+        return Status::Partial {
+            step: checkpoint_step(&cell.run_dir()),
+            stale_results,
+        };
+    }
+    if stale_results {
+        Status::Partial {
+            step: None,
+            stale_results,
+        }
+    } else {
+        Status::Todo
+    }
+}
+
+/// The step a resumed run continues from: `state.json`'s `step` (written at each
+/// checkpoint), else the last `step` of `metrics.jsonl`, else 0.
+fn checkpoint_step(run: &Path) -> Option<usize> {
+    let from_state = std::fs::read_to_string(run.join("state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["step"].as_u64());
+    let from_metrics = || {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .ok()?
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["step"].as_u64())
+    };
+    from_state.or_else(from_metrics).map(|s| s as usize)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Time and memory estimates
+
+/// What a cell costs on one libtorch thread of the 2-core VM d3d is developed on.
+struct Cost {
+    /// Training steps per second (the whole loop: sampling, logging, checkpoints).
+    steps_per_sec: f64,
+    /// Milliseconds per env step of `n` episodes batched = `decision_ms` + `n` ×
+    /// `decision_ms_per_episode`.
+    decision_ms: f64,
+    decision_ms_per_episode: f64,
+    /// Peak training RSS above the runtime's, MiB.
+    model_mib: f64,
+    /// Measured (false: a placeholder).
+    measured: bool,
+}
+
+/// Start-up of one child process (libtorch, MuJoCo, the dataset), seconds: `d3d train
+/// --preset tiny --steps 30` takes 1.28 s in all, `d3d eval` of a small run 0.5 s.
+const PROCESS_SECONDS: f64 = 1.0;
+/// Peak RSS of `d3d train --preset tiny` on a 0.4 MB dataset: 167 MB.
+const RUNTIME_MIB: f64 = 170.0;
+/// A 40 MB dataset file raised the peak by 66 MB (tiny preset): ×1.65, rounded up.
+const DATASET_FACTOR: f64 = 2.0;
+/// Safety margin on the memory estimate.
+const MEM_MARGIN: f64 = 1.25;
+
+/// The cost table: one libtorch thread of the 2-core VM d3d is developed on (other jobs may
+/// have shared it), Hopper-v4 dims; train speeds from the runs' `time/it_per_sec`, peak RSS
+/// from `/usr/bin/time -v` on a 40 MB dataset, decisions from `d3d eval` wall times
+/// (1 and 10 episodes, minus 0.5 s start-up, over the longest episode's steps). Sources:
+/// - d3d `paper`: 2415 ms per train step (docs/d3d.md, `d3d bench d3d`), 1.74 GB peak; its
+///   decision (10 s per episode) is derived, not measured: ≈ 25 ms per U-Net row forward (a
+///   third of the 2.4 s step over 32 rows) × 2 CFG rows × 200 DDPM steps.
+/// - d3d `cpu`: 47 steps/s over a whole run; decisions 7.8 ms for one episode, 20.0 ms for 10
+///   batched (docs/d3d.md); 248 MB peak.
+/// - d3d `tiny`: 300 steps in 4.7 s with start-up; decision a rough guess (~25-step episodes).
+/// - dt `cpu` 11 steps/s, 315 MB, decisions ≈ 1.6 / 2.6 ms (1 / 10 episodes); dt `paper`
+///   3.7 steps/s, 440 MB, decisions rough (30-step episodes); defog `cpu` 10 (masked) to 14
+///   (fine-tuning) steps/s, 314 MB, decisions ≈ 1.5 / 3.2 ms.
+/// - defog `paper`, dt and defog `tiny`: placeholders, not measured (marked in `--dry-run`);
+///   defog `paper` scaled from dt `paper` by its FLOPs (4× wider, 4/3 deeper, 4× the batch).
+/// - td3: 10 episodes × 1000 steps in 0.6 s (`d3d eval --policy expert`).
+fn cost(algo: Algo, preset: Option<Preset>) -> Cost {
+    let c = |steps_per_sec, decision_ms, per_ep, model_mib, measured| Cost {
+        steps_per_sec,
+        decision_ms,
+        decision_ms_per_episode: per_ep,
+        model_mib,
+        measured,
+    };
+    match (algo, preset.unwrap_or(Preset::Cpu)) {
+        (Algo::D3d, Preset::Paper) => c(0.41, 0.0, 10_000.0, 1550.0, true),
+        (Algo::D3d, Preset::Cpu) => c(47.0, 6.7, 1.33, 60.0, true),
+        (Algo::D3d, Preset::Tiny) => c(80.0, 3.0, 0.3, 20.0, true),
+        (Algo::Dt, Preset::Paper) => c(3.7, 3.0, 0.7, 190.0, true),
+        (Algo::Dt, Preset::Cpu) => c(11.0, 1.5, 0.12, 70.0, true),
+        (Algo::Defog, Preset::Paper) => c(0.05, 10.0, 5.0, 800.0, false),
+        (Algo::Defog, Preset::Cpu) => c(11.0, 1.4, 0.18, 70.0, true),
+        (Algo::Dt | Algo::Defog, Preset::Tiny) => c(100.0, 1.0, 0.1, 30.0, false),
+        (Algo::Td3, _) => c(f64::INFINITY, 0.02, 0.06, 0.0, true),
+    }
+}
+
+/// Training steps of a cell's run in all (DeFog: the masked phase + fine-tuning): the run's
+/// config.toml (`train_steps` + `finetune_steps`), else the preset's (`Preset::config`,
+/// `DtConfig::preset`), with the algo's `steps` in place of `train_steps`.
+fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
+    let a = &sw.algos[cell.algo];
+    let from_run = std::fs::read_to_string(cell.run_dir().join("config.toml"))
+        .ok()
+        .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
+        .and_then(|t| {
+            let n = |k: &str| {
+                t.get(k)
+                    .and_then(toml::Value::as_integer)
+                    .map(|v| v as usize)
+            };
+            Some((n("train_steps")?, n("finetune_steps").unwrap_or(0)))
+        });
+    let env = &sw.tasks[cell.task].env;
+    let preset = a.preset.unwrap_or(Preset::Cpu);
+    let (train, finetune) = from_run.unwrap_or_else(|| match a.algo {
+        Algo::D3d => (preset.config(env).train_steps, 0),
+        Algo::Dt | Algo::Defog => {
+            let c = DtConfig::preset(preset, env, a.algo == Algo::Defog);
+            (c.train_steps, c.finetune_steps)
+        }
+        Algo::Td3 => (0, 0),
+    });
+    a.steps.unwrap_or(train) + finetune
+}
+
+/// Estimated seconds left of a cell.
+fn time_estimate(sw: &Sweep, cell: &Cell, st: &Status) -> f64 {
+    let a = &sw.algos[cell.algo];
+    let c = cost(a.algo, a.preset);
+    let mut secs = 0.0;
+    if matches!(st, Status::Done) {
+        return secs;
+    }
+    if a.trains() {
+        let done = match st {
+            Status::Partial { step, .. } => step.unwrap_or(0),
+            _ => 0,
+        };
+        let left = target_steps(sw, cell).saturating_sub(done);
+        secs += PROCESS_SECONDS + left as f64 / c.steps_per_sec;
+    }
+    let decision_ms = c.decision_ms + c.decision_ms_per_episode * sw.episodes as f64;
+    let steps = sw.drop_rates.len() * a.estimation.len() * sw.tasks[cell.task].max_episode_steps;
+    secs + PROCESS_SECONDS + steps as f64 * decision_ms / 1000.0
+}
+
+/// Estimated peak memory of a cell, bytes (the module doc: "Parallel cells and memory").
+fn mem_estimate(sw: &Sweep, cell: &Cell) -> u64 {
+    let a = &sw.algos[cell.algo];
+    let data = cell
+        .dataset
+        .map_or(0, |d| sw.tasks[cell.task].datasets[d].bytes) as f64;
+    let mib = RUNTIME_MIB + cost(a.algo, a.preset).model_mib;
+    (MEM_MARGIN * (mib * 1024.0 * 1024.0 + DATASET_FACTOR * data)) as u64
+}
+
+/// MemAvailable of /proc/meminfo, bytes (None where there is none).
+fn mem_available() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    kib_field(&text, "MemAvailable:")
+}
+
+/// Resident memory of a process, bytes.
+fn rss(pid: u32) -> Option<u64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    kib_field(&text, "VmRSS:")
+}
+
+fn kib_field(text: &str, key: &str) -> Option<u64> {
+    let v = text.lines().find_map(|l| l.strip_prefix(key))?;
+    let kib: u64 = v.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn human_secs(s: f64) -> String {
+    if !s.is_finite() {
+        return "?".into();
+    }
+    let s = s.round() as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min {:02} s", s / 60, s % 60),
+        _ => format!("{} h {:02} min", s / 3600, (s % 3600) / 60),
+    }
+}
+
+fn mib(bytes: u64) -> String {
+    format!("{:.0} MiB", bytes as f64 / (1024.0 * 1024.0))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Running
+
+pub fn run(args: &SweepArgs) -> Result<()> {
+    if args.jobs == Some(0) {
+        anyhow::bail!("--jobs: must be at least 1");
+    }
+    let sw = parse(&args.config)?;
+    let cells = cells(&sw);
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = args.jobs.or(sw.jobs).unwrap_or(cores);
+    if args.dry_run {
+        dry_run(&sw, &cells, jobs);
+        return Ok(());
+    }
+    let failures = run_cells(&sw, &cells, jobs)?;
+    let report = report(&sw, &cells)?;
+    println!(
+        "results: {} ({} table{}), {}",
+        sw.out.join("results.md").display(),
+        report.tables.len(),
+        if report.tables.len() == 1 { "" } else { "s" },
+        sw.out.join("results.json").display()
+    );
+    if failures.is_empty() {
+        return Ok(());
+    }
+    println!("failed cells ({} of {}):", failures.len(), cells.len());
+    for f in &failures {
+        println!(
+            "  {} ({}): {} (log: {})",
+            f.cell,
+            f.phase,
+            f.error,
+            f.log.display()
+        );
+    }
+    let first = &failures[0];
+    Err(anyhow!(
+        "sweep file {}: {} of {} cells failed (first: {} ({}): {}); see {}",
+        sw.file,
+        failures.len(),
+        cells.len(),
+        first.cell,
+        first.phase,
+        first.error,
+        sw.out.join("sweep.jsonl").display()
+    ))
+}
+
+fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
+    println!(
+        "sweep {}: {} cells, {} jobs, out {}",
+        sw.file,
+        cells.len(),
+        jobs,
+        sw.out.display()
+    );
+    println!("{:<34} {:>14} {:>9}  cell", "status", "est. time", "memory");
+    let (mut total, mut longest) = (0.0f64, 0.0f64);
+    let mut placeholders: Vec<&str> = Vec::new();
+    let (mut n_done, mut n_partial, mut n_todo) = (0, 0, 0);
+    for cell in cells {
+        let st = status(sw, cell);
+        let a = &sw.algos[cell.algo];
+        let text = match &st {
+            Status::Done => {
+                n_done += 1;
+                "done".to_string()
+            }
+            Status::Partial {
+                step,
+                stale_results,
+            } => {
+                n_partial += 1;
+                match (step, stale_results) {
+                    (Some(s), _) => format!("partial (step {s} of {})", target_steps(sw, cell)),
+                    (None, false) => "partial (no checkpoint yet)".into(),
+                    (None, true) => "partial (stale results.json)".into(),
+                }
+            }
+            Status::Todo => {
+                n_todo += 1;
+                "to do".into()
+            }
+        };
+        let secs = time_estimate(sw, cell, &st);
+        let c = cost(a.algo, a.preset);
+        let mark = if !c.measured && !matches!(st, Status::Done) {
+            if !placeholders.contains(&a.algo.name()) {
+                placeholders.push(a.algo.name());
+            }
+            "*"
+        } else {
+            ""
+        };
+        total += secs;
+        longest = longest.max(secs);
+        let time = if matches!(st, Status::Done) {
+            "-".to_string()
+        } else {
+            format!("{}{mark}", human_secs(secs))
+        };
+        println!(
+            "{text:<34} {time:>14} {:>9}  {}",
+            mib(mem_estimate(sw, cell)),
+            cell.name
+        );
+    }
+    let est = (total / jobs as f64).max(longest);
+    println!(
+        "{n_done} done, {n_partial} partial, {n_todo} to do; estimated time ≈ {} with {jobs} \
+         jobs (speeds measured on one thread of a 2-core VM, sweep.rs `cost`; evaluation \
+         assumes full-length episodes, an upper bound)",
+        human_secs(est)
+    );
+    if !placeholders.is_empty() {
+        println!(
+            "* {} speeds are placeholders, not measured: their cells' times are guesses",
+            placeholders.join(", ")
+        );
+    }
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Phase {
+    Train,
+    Eval,
+}
+
+impl Phase {
+    fn name(self) -> &'static str {
+        match self {
+            Phase::Train => "train",
+            Phase::Eval => "eval",
+        }
+    }
+}
+
+impl Display for Phase {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A cell with a child process running.
+struct Running {
+    cell: usize,
+    phase: Phase,
+    child: Child,
+    started: Instant,
+    mem: u64,
+}
+
+struct Failure {
+    cell: String,
+    phase: Phase,
+    error: String,
+    log: PathBuf,
+}
+
+/// `<out>/sweep.jsonl`: one JSON object per event, appended.
+struct EventLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl EventLog {
+    fn open(path: &Path) -> Result<Self> {
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+        })
+    }
+
+    fn log(
+        &mut self,
+        event: &str,
+        cell: Option<&str>,
+        mut fields: serde_json::Value,
+    ) -> Result<()> {
+        let time = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        if let Some(m) = fields.as_object_mut() {
+            m.insert(
+                "time".into(),
+                serde_json::json!((time * 1000.0).round() / 1000.0),
+            );
+            m.insert("event".into(), event.into());
+            if let Some(c) = cell {
+                m.insert("cell".into(), c.into());
+            }
+        }
+        writeln!(self.file, "{fields}")
+            .with_context(|| format!("cannot write {}", self.path.display()))
+    }
+}
+
+/// Children die with the sweep: `PR_SET_PDEATHSIG` = SIGKILL (delivered when the thread
+/// that spawned them, the sweep's main thread, ends).
+#[cfg(target_os = "linux")]
+fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: the closure runs in the forked child before exec and only makes
+    // async-signal-safe calls (prctl, getppid, _exit).
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // the sweep died between fork and prctl: no signal will come
+            if libc::getppid() != parent {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_cmd: &mut Command) {}
+
+/// Starts `exe args` with stdout and stderr appended to `log` (after a `# ...` header line).
+fn spawn(exe: &Path, args: &[OsString], log: &Path) -> Result<Child> {
+    if let Some(dir) = log.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let mut out = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("cannot open {}", log.display()))?;
+    let line: Vec<String> = args
+        .iter()
+        .map(|a| a.to_string_lossy().into_owned())
+        .collect();
+    writeln!(out, "# d3d {}", line.join(" "))
+        .with_context(|| format!("cannot write {}", log.display()))?;
+    let err = out.try_clone()?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err);
+    die_with_parent(&mut cmd);
+    cmd.spawn()
+        .with_context(|| format!("cannot start {}", exe.display()))
+}
+
+fn csv<T: Display>(xs: &[T]) -> String {
+    xs.iter()
+        .map(|x| x.to_string())
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString> {
+    let a = &sw.algos[cell.algo];
+    let task = &sw.tasks[cell.task];
+    let mut v: Vec<OsString> = vec!["train".into(), "--algo".into(), a.algo.name().into()];
+    v.extend(["--env".into(), task.env.clone().into()]);
+    if let Some(d) = cell.dataset {
+        v.extend([
+            "--dataset".into(),
+            task.datasets[d].path.clone().into_os_string(),
+        ]);
+    }
+    if let Some(p) = a.preset {
+        v.extend(["--preset".into(), preset_name(p).into()]);
+    }
+    if let Some(s) = a.steps {
+        v.extend(["--steps".into(), s.to_string().into()]);
+    }
+    if let Some(s) = cell.seed {
+        v.extend(["--seed".into(), s.to_string().into()]);
+    }
+    v.extend(["--out".into(), cell.run_dir().into_os_string()]);
+    v.extend(["--threads".into(), "1".into()]);
+    if resume {
+        v.push("--resume".into());
+    }
+    v
+}
+
+fn eval_args(sw: &Sweep, cell: &Cell) -> Vec<OsString> {
+    let a = &sw.algos[cell.algo];
+    let task = &sw.tasks[cell.task];
+    let mut v: Vec<OsString> = vec!["eval".into()];
+    match &a.policy {
+        Some(p) => v.extend([
+            "--env".into(),
+            task.env.clone().into(),
+            "--policy".into(),
+            p.clone().into(),
+        ]),
+        None => v.extend(["--run".into(), cell.run_dir().into_os_string()]),
+    }
+    v.extend(["--drop-rates".into(), csv(&sw.drop_rates).into()]);
+    v.extend(["--episodes".into(), sw.episodes.to_string().into()]);
+    v.extend(["--seed".into(), sw.eval_seed.to_string().into()]);
+    v.extend(["--label".into(), a.label.clone().into()]);
+    if let Some(d) = cell.dataset {
+        v.extend(["--dataset".into(), task.datasets[d].name.clone().into()]);
+    }
+    if a.algo == Algo::D3d {
+        let e: Vec<&str> = a.estimation.iter().map(|e| e.name()).collect();
+        v.extend(["--estimation".into(), e.join(",").into()]);
+    }
+    v.extend(["--json".into(), cell.results().into_os_string()]);
+    v.extend(["--threads".into(), "1".into()]);
+    v
+}
+
+/// The error line of a child's log: its last attempt's last `d3d: ...` line, else its last
+/// non-empty line.
+fn last_error_line(log: &Path) -> String {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let attempt = text.rsplit("\n# d3d ").next().unwrap_or(&text);
+    let lines: Vec<&str> = attempt
+        .lines()
+        .skip(1)
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    lines
+        .iter()
+        .rev()
+        .find(|l| l.starts_with("d3d:"))
+        .or(lines.last())
+        .map_or_else(|| "(no output)".to_string(), |l| l.to_string())
+}
+
+fn exit_text(st: ExitStatus) -> String {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        if let Some(sig) = st.signal() {
+            return format!("killed by signal {sig}");
+        }
+    }
+    match st.code() {
+        Some(c) => format!("exit {c}"),
+        None => "exit ?".into(),
+    }
+}
+
+/// Runs the cells that are not done; returns the failed ones.
+fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
+    std::fs::create_dir_all(&sw.out).with_context(|| {
+        format!(
+            "sweep file {}: key `out`: cannot create {}",
+            sw.file,
+            sw.out.display()
+        )
+    })?;
+    let mut log = EventLog::open(&sw.out.join("sweep.jsonl"))?;
+    let exe = std::env::current_exe().context("cannot find the d3d executable")?;
+    log.log(
+        "sweep",
+        None,
+        serde_json::json!({"config": sw.file, "cells": cells.len(), "jobs": jobs, "pid": std::process::id()}),
+    )?;
+    let mut pending: VecDeque<usize> = VecDeque::new();
+    for (i, c) in cells.iter().enumerate() {
+        if matches!(status(sw, c), Status::Done) {
+            println!("skip {} (done: {})", c.name, c.results().display());
+            log.log("skip", Some(&c.name), serde_json::json!({}))?;
+        } else {
+            pending.push_back(i);
+        }
+    }
+    let est: f64 = pending
+        .iter()
+        .map(|&i| time_estimate(sw, &cells[i], &status(sw, &cells[i])))
+        .sum();
+    println!(
+        "{} of {} cells to run, {jobs} at once (estimated ≈ {}; `--dry-run` lists them)",
+        pending.len(),
+        cells.len(),
+        human_secs(est / jobs as f64)
+    );
+    let bar = ProgressBar::new(pending.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] [{bar:30}] {pos}/{len} cells, ETA {eta} {wide_msg}",
+        )?
+        .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(Duration::from_millis(250));
+    let mut running: Vec<Running> = Vec::new();
+    let mut failures: Vec<Failure> = Vec::new();
+    let mut waiting_for: Option<usize> = None;
+    loop {
+        // reap the children that ended
+        let mut i = 0;
+        while i < running.len() {
+            let Some(exit) = running[i].child.try_wait().context("waiting for a child")? else {
+                i += 1;
+                continue;
+            };
+            let r = running.swap_remove(i);
+            let cell = &cells[r.cell];
+            let log_path = cell.dir.join(format!("{}.log", r.phase));
+            let secs = r.started.elapsed().as_secs_f64();
+            let failed = |error: String, log: &mut EventLog, failures: &mut Vec<Failure>| {
+                bar.suspend(|| println!("failed {} ({}): {error}", cell.name, r.phase));
+                bar.inc(1);
+                failures.push(Failure {
+                    cell: cell.name.clone(),
+                    phase: r.phase,
+                    error: error.clone(),
+                    log: log_path.clone(),
+                });
+                log.log(
+                    "failed",
+                    Some(&cell.name),
+                    serde_json::json!({"phase": r.phase.name(), "seconds": secs, "error": error,
+                        "log": log_path.display().to_string()}),
+                )
+            };
+            if !exit.success() {
+                let error = format!("{}: {}", exit_text(exit), last_error_line(&log_path));
+                failed(error, &mut log, &mut failures)?;
+                continue;
+            }
+            match r.phase {
+                Phase::Train => {
+                    let args = eval_args(sw, cell);
+                    match spawn(&exe, &args, &cell.dir.join("eval.log")) {
+                        Ok(child) => {
+                            log.log(
+                                "start",
+                                Some(&cell.name),
+                                serde_json::json!({"phase": "eval", "pid": child.id(), "resume": false}),
+                            )?;
+                            running.push(Running {
+                                phase: Phase::Eval,
+                                child,
+                                ..r
+                            });
+                        }
+                        Err(e) => failed(format!("{e:#}"), &mut log, &mut failures)?,
+                    }
+                }
+                Phase::Eval => {
+                    let ok = read_results(&cell.results())
+                        .is_some_and(|f| f.covers(sw, &sw.algos[cell.algo]));
+                    if ok {
+                        bar.suspend(|| println!("done {} in {}", cell.name, human_secs(secs)));
+                        bar.inc(1);
+                        log.log(
+                            "done",
+                            Some(&cell.name),
+                            serde_json::json!({"seconds": secs}),
+                        )?;
+                    } else {
+                        let error = format!(
+                            "{} does not hold the sweep's settings",
+                            cell.results().display()
+                        );
+                        failed(error, &mut log, &mut failures)?;
+                    }
+                }
+            }
+        }
+        // start cells while slots and memory allow
+        while running.len() < jobs {
+            let Some(&next) = pending.front() else { break };
+            let cell = &cells[next];
+            let need = mem_estimate(sw, cell);
+            let avail = mem_available();
+            let reserved: u64 = running
+                .iter()
+                .map(|r| r.mem.saturating_sub(rss(r.child.id()).unwrap_or(0)))
+                .sum();
+            let fits = avail.is_none_or(|a| need + reserved <= a);
+            if !fits && !running.is_empty() {
+                if waiting_for != Some(next) {
+                    waiting_for = Some(next);
+                    log.log(
+                        "wait_memory",
+                        Some(&cell.name),
+                        serde_json::json!({"need": need, "reserved": reserved, "available": avail}),
+                    )?;
+                }
+                bar.set_message(format!(
+                    "{} waits for memory ({} needed, {} available)",
+                    cell.name,
+                    mib(need),
+                    mib(avail.unwrap_or(0).saturating_sub(reserved))
+                ));
+                break;
+            }
+            if !fits {
+                bar.suspend(|| {
+                    println!(
+                        "warning: {} may not fit in memory ({} estimated, {} available); \
+                         starting it as nothing else runs",
+                        cell.name,
+                        mib(need),
+                        mib(avail.unwrap_or(0))
+                    )
+                });
+            }
+            pending.pop_front();
+            let algo = &sw.algos[cell.algo];
+            let (phase, args, resume) = if algo.trains() {
+                let resume = cell.run_dir().join("config.toml").is_file();
+                (Phase::Train, train_args(sw, cell, resume), resume)
+            } else {
+                (Phase::Eval, eval_args(sw, cell), false)
+            };
+            let started = Instant::now();
+            match spawn(&exe, &args, &cell.dir.join(format!("{phase}.log"))) {
+                Ok(child) => {
+                    log.log(
+                        "start",
+                        Some(&cell.name),
+                        serde_json::json!({"phase": phase.name(), "pid": child.id(), "resume": resume,
+                            "mem_estimate": need}),
+                    )?;
+                    running.push(Running {
+                        cell: next,
+                        phase,
+                        child,
+                        started,
+                        mem: need,
+                    });
+                }
+                Err(e) => {
+                    let error = format!("{e:#}");
+                    bar.suspend(|| println!("failed {} ({phase}): {error}", cell.name));
+                    bar.inc(1);
+                    log.log(
+                        "failed",
+                        Some(&cell.name),
+                        serde_json::json!({"phase": phase.name(), "seconds": 0.0, "error": error}),
+                    )?;
+                    failures.push(Failure {
+                        cell: cell.name.clone(),
+                        phase,
+                        error,
+                        log: cell.dir.join(format!("{phase}.log")),
+                    });
+                }
+            }
+        }
+        if running.is_empty() && pending.is_empty() {
+            break;
+        }
+        if waiting_for.is_none_or(|w| pending.front() != Some(&w)) {
+            let names: Vec<String> = running
+                .iter()
+                .map(|r| format!("{} ({})", cells[r.cell].name, r.phase))
+                .collect();
+            bar.set_message(names.join(", "));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    bar.finish_and_clear();
+    log.log("end", None, serde_json::json!({"failed": failures.len()}))?;
+    Ok(failures)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Results: tables, figures, JSON
+
+#[derive(Serialize)]
+struct Report {
+    config: String,
+    drop_rates: Vec<f64>,
+    episodes: usize,
+    eval_seed: u64,
+    tables: Vec<ResultTable>,
+}
+
+/// One task and dataset (the dataset is None for a task without datasets).
+#[derive(Serialize)]
+struct ResultTable {
+    env: String,
+    dataset: Option<String>,
+    /// `normalized` (D4RL normalized score) or `return` (the task has no reference scores).
+    score: &'static str,
+    figures: Vec<String>,
+    methods: Vec<MethodRow>,
+}
+
+#[derive(Serialize)]
+struct MethodRow {
+    method: String,
+    label: String,
+    algo: Algo,
+    estimation: &'static str,
+    seeds_done: usize,
+    seeds_total: usize,
+    /// `seeds` (Student t over the seeds' means), `episodes` (one seed: its episode CI), or
+    /// `none` (no seed done).
+    ci: &'static str,
+    points: Vec<Point>,
+}
+
+#[derive(Serialize)]
+struct Point {
+    drop_rate: f64,
+    mean: Option<f64>,
+    ci95: Option<f64>,
+    /// Each done seed's mean, in seed order.
+    per_seed: Vec<f64>,
+}
+
+fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
+    let loaded: Vec<Option<EvalFile>> = cells
+        .iter()
+        .map(|c| read_results(&c.results()).filter(|r| r.covers(sw, &sw.algos[c.algo])))
+        .collect();
+    let mut tables = Vec::new();
+    for (ti, task) in sw.tasks.iter().enumerate() {
+        let datasets: Vec<Option<usize>> = if task.datasets.is_empty() {
+            vec![None]
+        } else {
+            (0..task.datasets.len()).map(Some).collect()
+        };
+        for di in datasets {
+            // the algo's cells of this table: its seeds here, or the task's evaluation cell
+            let members = |ai: usize| -> Vec<usize> {
+                (0..cells.len())
+                    .filter(|&i| {
+                        let c = &cells[i];
+                        c.task == ti && c.algo == ai && (c.dataset.is_none() || c.dataset == di)
+                    })
+                    .collect()
+            };
+            let all: Vec<&EvalFile> = (0..sw.algos.len())
+                .flat_map(&members)
+                .filter_map(|i| loaded[i].as_ref())
+                .collect();
+            let normalized = all
+                .iter()
+                .all(|f| f.results.iter().all(|s| s.normalized_mean.is_some()));
+            let mut methods = Vec::new();
+            for (ai, a) in sw.algos.iter().enumerate() {
+                if a.algo.trained() && di.is_none() {
+                    continue;
+                }
+                let member = members(ai);
+                let done: Vec<&EvalFile> =
+                    member.iter().filter_map(|&i| loaded[i].as_ref()).collect();
+                for &est in &a.estimation {
+                    let points = sw
+                        .drop_rates
+                        .iter()
+                        .map(|&rate| {
+                            let settings: Vec<&EvalSetting> =
+                                done.iter().filter_map(|f| f.setting(rate, est)).collect();
+                            let value = |s: &EvalSetting| {
+                                if normalized {
+                                    (s.normalized_mean.unwrap_or(f64::NAN), s.normalized_ci95)
+                                } else {
+                                    (s.return_mean, s.return_ci95)
+                                }
+                            };
+                            let per_seed: Vec<f64> = settings.iter().map(|s| value(s).0).collect();
+                            let (mean, ci95) = match settings.as_slice() {
+                                [] => (None, None),
+                                [one] => (Some(value(one).0), value(one).1),
+                                _ => {
+                                    let m = mean_ci(&per_seed);
+                                    (Some(m.mean), Some(m.ci95))
+                                }
+                            };
+                            Point {
+                                drop_rate: rate,
+                                mean: mean.filter(|m| m.is_finite()),
+                                ci95: ci95.filter(|c| c.is_finite()),
+                                per_seed,
+                            }
+                        })
+                        .collect();
+                    methods.push(MethodRow {
+                        method: a.method(est),
+                        label: a.label.clone(),
+                        algo: a.algo,
+                        estimation: est.name(),
+                        seeds_done: done.len(),
+                        seeds_total: member.len(),
+                        ci: match done.len() {
+                            0 => "none",
+                            1 => "episodes",
+                            _ => "seeds",
+                        },
+                        points,
+                    });
+                }
+            }
+            tables.push(ResultTable {
+                env: task.env.clone(),
+                dataset: di.map(|d| task.datasets[d].name.clone()),
+                score: if normalized { "normalized" } else { "return" },
+                figures: Vec::new(),
+                methods,
+            });
+        }
+    }
+    for t in &mut tables {
+        let series: Vec<Series> = t
+            .methods
+            .iter()
+            .map(|m| Series {
+                label: m.method.clone(),
+                points: m
+                    .points
+                    .iter()
+                    .filter_map(|p| {
+                        p.mean
+                            .map(|mean| (p.drop_rate, mean, p.ci95.unwrap_or(0.0)))
+                    })
+                    .collect(),
+            })
+            .filter(|s| !s.points.is_empty())
+            .collect();
+        if series.is_empty() {
+            continue;
+        }
+        let (stem, title) = match &t.dataset {
+            Some(d) => (format!("fig-{}-{d}", t.env), format!("{} — {d}", t.env)),
+            None => (format!("fig-{}", t.env), t.env.clone()),
+        };
+        for ext in ["png", "svg"] {
+            let name = format!("{stem}.{ext}");
+            write_figure(&series, &title, t.score == "return", &sw.out.join(&name))?;
+            t.figures.push(name);
+        }
+    }
+    let report = Report {
+        config: sw.file.clone(),
+        drop_rates: sw.drop_rates.clone(),
+        episodes: sw.episodes,
+        eval_seed: sw.eval_seed,
+        tables,
+    };
+    crate::out::write_atomic(
+        &sw.out.join("results.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    crate::out::write_atomic(&sw.out.join("results.md"), markdown(&report).as_bytes())?;
+    Ok(report)
+}
+
+fn markdown(r: &Report) -> String {
+    let mut s = format!(
+        "# Sweep results: {}\n\n\
+         Entries: D4RL normalized score (raw return where a task has no reference scores), \
+         mean over the training seeds of each seed's mean ± 95% CI (Student t over the \
+         seeds); a method with one seed done shows the CI over its episodes instead. \
+         {} episodes per setting, eval seed {}. Frozen online policies (td3) are one cell per \
+         task, the same in each dataset's table. Written by `d3d sweep`.\n",
+        r.config, r.episodes, r.eval_seed
+    );
+    for t in &r.tables {
+        let title = match &t.dataset {
+            Some(d) => format!("{} — {d}", t.env),
+            None => t.env.clone(),
+        };
+        s += &format!("\n## {title}\n\n");
+        if t.score == "return" {
+            s += "(raw returns: no reference scores for this task)\n\n";
+        }
+        s += "| method |";
+        for rate in &r.drop_rates {
+            s += &format!(" μ = {rate} |");
+        }
+        s += " seeds |\n|---|";
+        for _ in &r.drop_rates {
+            s += "---:|";
+        }
+        s += "---|\n";
+        for m in &t.methods {
+            s += &format!("| {} |", m.method);
+            for p in &m.points {
+                s += &match (p.mean, p.ci95) {
+                    (Some(mean), Some(ci)) => format!(" {mean:.1} ± {ci:.1} |"),
+                    (Some(mean), None) => format!(" {mean:.1} |"),
+                    _ => " – |".into(),
+                };
+            }
+            let note = if m.seeds_done == 1 {
+                " (1 seed: CI over episodes)"
+            } else {
+                ""
+            };
+            s += &format!(" {}/{}{note} |\n", m.seeds_done, m.seeds_total);
+        }
+        if let Some(png) = t.figures.iter().find(|f| f.ends_with(".png")) {
+            s += &format!("\n![{title}]({png})\n");
+        }
+    }
+    s
+}
+
+/// An algo's `runs` table: `"ENV/DATASET" = "RUN_DIR"`, each folder a `d3d train` run of
+/// `algo` (checked against the tasks once they are read).
+fn pretrained_runs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<PretrainedRun>> {
+    let table = v
+        .as_table()
+        .ok_or_else(|| a.error("runs", "must be a table of \"ENV/DATASET\" = \"RUN_DIR\""))?;
+    if table.is_empty() {
+        return Err(a.error("runs", "must not be empty"));
+    }
+    let mut runs = Vec::new();
+    for (k, v) in table {
+        let key = format!("runs.\"{k}\"");
+        let Some((env, dataset)) = k.split_once('/') else {
+            return Err(a.error(&key, "the key must be \"ENV/DATASET\""));
+        };
+        let dir = PathBuf::from(
+            v.as_str()
+                .ok_or_else(|| a.error(&key, "must be a run folder's path"))?,
+        );
+        let kind = crate::eval::run_kind(&dir).map_err(|e| a.error(&key, e))?;
+        if kind.name().to_lowercase() != algo.name() {
+            return Err(a.error(
+                &key,
+                format!(
+                    "{}: a {} run, not {}",
+                    dir.display(),
+                    kind.name(),
+                    algo.name()
+                ),
+            ));
+        }
+        runs.push(PretrainedRun {
+            env: env.to_string(),
+            dataset: dataset.to_string(),
+            dir,
+        });
+    }
+    Ok(runs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, text: &str) -> PathBuf {
+        let p = dir.join("s.toml");
+        std::fs::write(&p, text).expect("write");
+        p
+    }
+
+    /// The grid's cells: td3 once per task first, then seed-major; d3d rows per estimation.
+    #[test]
+    fn cells_are_laid_out_seed_major_with_td3_once_per_task() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let data = dir.path().join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let text = format!(
+            "out = \"o\"\ndrop_rates = [0, 0.5]\nseeds = [0, 1]\n\
+             [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ b = \"{d}\", a = \"{d}\" }}\n\
+             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\nestimation = [\"direct\"]\n\
+             [[algos]]\nlabel = \"TD3\"\nalgo = \"td3\"\npolicy = \"expert\"\n",
+            d = data.display()
+        );
+        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let names: Vec<String> = cells(&sw).into_iter().map(|c| c.name).collect();
+        assert_eq!(
+            names,
+            [
+                "Hopper-v4/TD3",
+                "Hopper-v4/a/D3D/seed0",
+                "Hopper-v4/b/D3D/seed0",
+                "Hopper-v4/a/D3D/seed1",
+                "Hopper-v4/b/D3D/seed1"
+            ]
+        );
+        assert_eq!(sw.drop_rates, [0.0, 0.5]);
+        assert_eq!(sw.algos[0].method(Estimation::Direct), "D3D-direct");
+        assert_eq!(sw.algos[1].method(Estimation::Hold), "TD3");
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let base = "out = \"o\"\nseeds = [0]\n[[tasks]]\nenv = \"Hopper-v4\"\n\
+                    [[algos]]\nlabel = \"TD3\"\nalgo = \"td3\"\npolicy = \"expert\"\n";
+        for (rates, needle) in [
+            ("[0, \"x\"]", "key `drop_rates[1]`: invalid type"),
+            ("[0, 1.0]", "key `drop_rates[1]`: 1 is outside [0, 1)"),
+            ("[0.2, 0.2]", "key `drop_rates[1]`: 0.2 is listed twice"),
+        ] {
+            let p = write(dir.path(), &format!("drop_rates = {rates}\n{base}"));
+            let e = format!("{:#}", parse(&p).err().expect("an error"));
+            assert!(e.contains(needle), "{e}");
+        }
+    }
+
+    #[test]
+    fn time_formats() {
+        assert_eq!(human_secs(42.4), "42 s");
+        assert_eq!(human_secs(125.0), "2 min 05 s");
+        assert_eq!(human_secs(3.0 * 3600.0 + 300.0), "3 h 05 min");
+    }
+}

@@ -1,0 +1,474 @@
+//! `d3d sweep` through the CLI in seconds, on a random Hopper dataset (`d3d collect`): a grid
+//! of D3D (`tiny`, two estimations), DeFog (`tiny`) and the shipped TD3 expert over 2 seeds ×
+//! 2 drop rates runs to results.md / results.json / figures and skips everything when rerun; a
+//! sweep killed during training leaves no trainer behind, lists its cells as done / partial /
+//! to do, and its rerun skips the finished cells and resumes the killed one from its
+//! checkpoint; an algo with `runs` evaluates the given trained run instead of training; bad
+//! sweep files exit 2 with one line naming the file and the key. (DT's CLI path is tested in
+//! dt_cli.rs; here it is the pretrained run.)
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn d3d(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .args(args)
+        .output()
+        .expect("run d3d")
+}
+
+fn ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
+/// A random Hopper-v4 dataset of 2000 transitions.
+fn dataset(dir: &Path) -> PathBuf {
+    let data = dir.join("hopper-random.hdf5");
+    ok(&d3d(&[
+        "collect",
+        "--env",
+        "Hopper-v4",
+        "--policy",
+        "random",
+        "--transitions",
+        "2000",
+        "--seed",
+        "0",
+        "--out",
+        s(&data),
+    ]));
+    data
+}
+
+/// The events of `sweep.jsonl` after its `nth` (0-based) `sweep` event, up to the next one.
+fn events(out: &Path, nth: usize) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(out.join("sweep.jsonl")).expect("sweep.jsonl");
+    let all: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    all.split(|e| e["event"] == "sweep")
+        .nth(nth + 1)
+        .expect("that many sweeps")
+        .to_vec()
+}
+
+fn of<'a>(events: &'a [serde_json::Value], event: &str, cell: &str) -> Vec<&'a serde_json::Value> {
+    events
+        .iter()
+        .filter(|e| e["event"] == event && e["cell"] == cell)
+        .collect()
+}
+
+fn sweep_file(dir: &Path, data: &Path, jobs: usize, d3d_steps: usize, defog: bool) -> PathBuf {
+    let defog = if defog {
+        "[[algos]]\nlabel = \"DeFog\"\nalgo = \"defog\"\npreset = \"tiny\"\nsteps = 20\n"
+    } else {
+        ""
+    };
+    let text = format!(
+        "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0, 1]\nepisodes = 2\neval_seed = 0\n\
+         jobs = {jobs}\n\
+         [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
+         [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\nsteps = {d3d_steps}\n\
+         estimation = [\"iterative\", \"direct\"]\n\
+         {defog}\
+         [[algos]]\nlabel = \"TD3\"\nalgo = \"td3\"\npolicy = \"expert\"\n",
+        out = s(&dir.join("out")),
+        data = s(data),
+    );
+    let path = dir.join("sweep.toml");
+    std::fs::write(&path, text).expect("write sweep file");
+    path
+}
+
+#[test]
+fn sweep_runs_the_grid_then_skips_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    let config = sweep_file(dir.path(), &data, 2, 30, true);
+    let out = dir.path().join("out");
+    let run = d3d(&["sweep", "--config", s(&config)]);
+    ok(&run);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let cells = [
+        "Hopper-v4/TD3",
+        "Hopper-v4/random/D3D/seed0",
+        "Hopper-v4/random/DeFog/seed0",
+        "Hopper-v4/random/D3D/seed1",
+        "Hopper-v4/random/DeFog/seed1",
+    ];
+    let ev = events(&out, 0);
+    for c in cells {
+        assert!(stdout.contains(&format!("done {c} in")), "{c}: {stdout}");
+        assert_eq!(of(&ev, "done", c).len(), 1, "{c}");
+        assert!(of(&ev, "done", c)[0]["seconds"].as_f64().expect("seconds") > 0.0);
+        assert!(of(&ev, "start", c).iter().all(|e| e["pid"].is_u64()));
+        assert!(out.join(c).join("results.json").is_file(), "{c}");
+        if c.ends_with("TD3") {
+            assert!(out.join(c).join("eval.log").is_file());
+        } else {
+            for f in ["run/config.toml", "train.log", "eval.log"] {
+                assert!(out.join(c).join(f).is_file(), "{c}/{f}");
+            }
+        }
+    }
+    // each trained cell: a train and an eval process; TD3: an eval only
+    assert_eq!(ev.iter().filter(|e| e["event"] == "start").count(), 9);
+
+    let agg = read_json(&out.join("results.json"));
+    let tables = agg["tables"].as_array().expect("tables");
+    assert_eq!(tables.len(), 1);
+    assert_eq!(tables[0]["env"], "Hopper-v4");
+    assert_eq!(tables[0]["dataset"], "random");
+    assert_eq!(tables[0]["score"], "normalized");
+    let methods = tables[0]["methods"].as_array().expect("methods");
+    let names: Vec<&str> = methods
+        .iter()
+        .map(|m| m["method"].as_str().expect("name"))
+        .collect();
+    assert_eq!(names, ["D3D-iterative", "D3D-direct", "DeFog", "TD3"]);
+    for m in methods {
+        let td3 = m["method"] == "TD3";
+        let seeds = if td3 { 1 } else { 2 };
+        assert_eq!(m["seeds_done"], seeds, "{m}");
+        assert_eq!(m["seeds_total"], seeds, "{m}");
+        assert_eq!(m["ci"], if td3 { "episodes" } else { "seeds" }, "{m}");
+        let points = m["points"].as_array().expect("points");
+        assert_eq!(points.len(), 2);
+        for (p, rate) in points.iter().zip([0.0, 0.5]) {
+            assert_eq!(p["drop_rate"].as_f64(), Some(rate));
+            let per_seed: Vec<f64> = p["per_seed"]
+                .as_array()
+                .expect("per_seed")
+                .iter()
+                .map(|v| v.as_f64().expect("number"))
+                .collect();
+            assert_eq!(per_seed.len(), seeds);
+            let mean = p["mean"].as_f64().expect("mean");
+            let avg = per_seed.iter().sum::<f64>() / per_seed.len() as f64;
+            assert!((mean - avg).abs() < 1e-9, "mean of the seeds' means: {p}");
+            assert!(p["ci95"].as_f64().expect("ci") >= 0.0);
+        }
+    }
+    // the mean of the seeds matches the cells' own results.json
+    let cell0 = read_json(&out.join("Hopper-v4/random/D3D/seed0/results.json"));
+    let cell1 = read_json(&out.join("Hopper-v4/random/D3D/seed1/results.json"));
+    let norm = |v: &serde_json::Value, est: &str| {
+        v["results"]
+            .as_array()
+            .expect("results")
+            .iter()
+            .find(|r| r["estimation"] == est && r["drop_rate"] == 0.5)
+            .expect("setting")["normalized_mean"]
+            .as_f64()
+            .expect("normalized")
+    };
+    let want = (norm(&cell0, "direct") + norm(&cell1, "direct")) / 2.0;
+    let got = methods[1]["points"][1]["mean"].as_f64().expect("mean");
+    assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    assert_eq!(cell0["dataset"], "random");
+    assert_eq!(cell0["label"], "D3D");
+
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains("## Hopper-v4 — random"), "{md}");
+    assert!(md.contains("| method | μ = 0 | μ = 0.5 | seeds |"), "{md}");
+    for name in names {
+        assert!(md.contains(&format!("| {name} | ")), "{name}: {md}");
+    }
+    assert!(md.contains(" 2/2 |"), "{md}");
+    assert!(md.contains(" 1/1 (1 seed: CI over episodes) |"), "{md}");
+    let png = std::fs::read(out.join("fig-Hopper-v4-random.png")).expect("png");
+    assert!(png.starts_with(b"\x89PNG"));
+    let svg = std::fs::read_to_string(out.join("fig-Hopper-v4-random.svg")).expect("svg");
+    assert!(svg.contains("<svg") && svg.contains("D3D-iterative"));
+
+    // a second run skips every cell and still writes the results
+    std::fs::remove_file(out.join("results.md")).expect("rm");
+    let again = d3d(&["sweep", "--config", s(&config)]);
+    ok(&again);
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    let ev = events(&out, 1);
+    for c in cells {
+        assert!(stdout.contains(&format!("skip {c} (done")), "{c}: {stdout}");
+        assert_eq!(of(&ev, "skip", c).len(), 1);
+    }
+    assert!(!ev.iter().any(|e| e["event"] == "start"));
+    assert!(out.join("results.md").is_file());
+    let dry = d3d(&["sweep", "--config", s(&config), "--dry-run"]);
+    ok(&dry);
+    let text = String::from_utf8_lossy(&dry.stdout);
+    assert!(text.contains("5 done, 0 partial, 0 to do"), "{text}");
+}
+
+/// An algo with `runs` has one evaluation-only cell per listed (env, dataset), whatever the
+/// seeds: the given run is evaluated, not trained (its files are untouched), and shows as one
+/// seed in the table; a run of another algorithm or a dataset the task lacks is refused.
+#[test]
+fn pretrained_runs_are_evaluated_not_trained() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    let run = dir.path().join("dt-run");
+    ok(&d3d(&[
+        "train",
+        "--algo",
+        "dt",
+        "--env",
+        "Hopper-v4",
+        "--dataset",
+        s(&data),
+        "--preset",
+        "tiny",
+        "--steps",
+        "20",
+        "--out",
+        s(&run),
+    ]));
+    let before = std::fs::read(run.join("model.safetensors")).expect("weights");
+    let write = |algo: &str, key: &str| {
+        let text = format!(
+            "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0, 1]\nepisodes = 2\n\
+             [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
+             [[algos]]\nlabel = \"DT\"\nalgo = \"{algo}\"\nruns = {{ \"{key}\" = \"{run}\" }}\n",
+            out = s(&dir.path().join("out")),
+            data = s(&data),
+            run = s(&run),
+        );
+        let path = dir.path().join("pre.toml");
+        std::fs::write(&path, text).expect("write");
+        path
+    };
+    let config = write("dt", "Hopper-v4/random");
+    let sweep = d3d(&["sweep", "--config", s(&config)]);
+    ok(&sweep);
+    let out = dir.path().join("out");
+    let ev = events(&out, 0);
+    let cell = "Hopper-v4/random/DT/pretrained";
+    let starts: Vec<_> = ev.iter().filter(|e| e["event"] == "start").collect();
+    assert_eq!(starts.len(), 1, "{starts:?}");
+    assert_eq!(starts[0]["cell"], cell);
+    assert_eq!(starts[0]["phase"], "eval");
+    let r = read_json(&out.join(cell).join("results.json"));
+    assert_eq!(r["algo"], "dt");
+    assert_eq!(r["run"], s(&run));
+    assert_eq!(
+        std::fs::read(run.join("model.safetensors")).expect("weights"),
+        before
+    );
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains("| DT | "), "{md}");
+    assert!(md.contains(" 1/1 (1 seed: CI over episodes) |"), "{md}");
+    for (algo, key, needle) in [
+        ("defog", "Hopper-v4/random", "a DT run, not defog"),
+        ("dt", "Hopper-v4/expert", "not a dataset of Hopper-v4"),
+        ("dt", "Walker2d-v4/random", "not a task of the sweep"),
+        ("dt", "random", "\"ENV/DATASET\""),
+    ] {
+        let bad = d3d(&["sweep", "--config", s(&write(algo, key))]);
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert_eq!(bad.status.code(), Some(2), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(
+            err.contains("runs") && err.contains(needle),
+            "{needle}: {err}"
+        );
+    }
+}
+
+/// Whether process `pid` is gone (or a zombie: killed, not yet reaped).
+fn dead(pid: u64) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        // "pid (comm) S ...": the state follows the last ')'
+        Ok(stat) => stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with(['Z', 'X'])),
+    }
+}
+
+#[test]
+fn killed_sweep_resumes_only_unfinished_cells() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    // one cell at a time, D3D long enough (300 steps, a checkpoint every 10) to be killed
+    let config = sweep_file(dir.path(), &data, 1, 300, false);
+    let out = dir.path().join("out");
+    let seed0 = out.join("Hopper-v4/random/D3D/seed0");
+    let mut sweep = Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .args(["sweep", "--config", s(&config)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start sweep");
+    // the first cell (TD3) finished and the second has a checkpoint: kill the sweep
+    let t0 = Instant::now();
+    while !(out.join("Hopper-v4/TD3/results.json").is_file()
+        && seed0.join("run/state.json").is_file())
+    {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no checkpoint");
+        assert!(sweep.try_wait().expect("wait").is_none(), "sweep ended");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    sweep.kill().expect("kill");
+    sweep.wait().expect("reap");
+    let ev = events(&out, 0);
+    let starts = of(&ev, "start", "Hopper-v4/random/D3D/seed0");
+    assert_eq!(starts.len(), 1, "{ev:?}");
+    assert_eq!(starts[0]["phase"], "train");
+    let trainer = starts[0]["pid"].as_u64().expect("pid");
+    let t0 = Instant::now();
+    while !dead(trainer) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "trainer {trainer} outlived the sweep"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!seed0.join("results.json").exists());
+    let step = |run: &Path| -> u64 {
+        read_json(&run.join("state.json"))["step"]
+            .as_u64()
+            .expect("step")
+    };
+    let killed_at = step(&seed0.join("run"));
+    assert!((10..300).contains(&killed_at), "{killed_at}");
+    let metrics_before: Vec<String> = std::fs::read_to_string(seed0.join("run/metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(str::to_string)
+        .filter(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("json");
+            v["step"].as_u64().expect("step") <= killed_at
+        })
+        .collect();
+    assert!(!metrics_before.is_empty());
+
+    let dry = d3d(&["sweep", "--config", s(&config), "--dry-run"]);
+    ok(&dry);
+    let text = String::from_utf8_lossy(&dry.stdout);
+    let line = |cell: &str| -> String {
+        text.lines()
+            .find(|l| l.ends_with(cell))
+            .unwrap_or_else(|| panic!("{cell} not listed: {text}"))
+            .to_string()
+    };
+    assert!(line("Hopper-v4/TD3").starts_with("done"), "{text}");
+    assert!(
+        line("D3D/seed0").starts_with(&format!("partial (step {killed_at} of 300)")),
+        "{text}"
+    );
+    assert!(line("D3D/seed1").starts_with("to do"), "{text}");
+    assert!(text.contains("1 done, 1 partial, 1 to do"), "{text}");
+
+    ok(&d3d(&["sweep", "--config", s(&config)]));
+    let ev = events(&out, 1);
+    assert_eq!(of(&ev, "skip", "Hopper-v4/TD3").len(), 1);
+    assert!(of(&ev, "start", "Hopper-v4/TD3").is_empty());
+    let resumed = of(&ev, "start", "Hopper-v4/random/D3D/seed0");
+    assert_eq!(resumed[0]["phase"], "train");
+    assert_eq!(resumed[0]["resume"], true);
+    let fresh = of(&ev, "start", "Hopper-v4/random/D3D/seed1");
+    assert_eq!(fresh[0]["resume"], false);
+    for c in ["Hopper-v4/random/D3D/seed0", "Hopper-v4/random/D3D/seed1"] {
+        assert_eq!(of(&ev, "done", c).len(), 1, "{c}");
+    }
+    // the resumed run kept its metrics up to the checkpoint and continued to the end
+    let train_log = std::fs::read_to_string(seed0.join("train.log")).expect("train.log");
+    let attempts: Vec<&str> = train_log
+        .lines()
+        .filter(|l| l.starts_with("# d3d train"))
+        .collect();
+    assert_eq!(attempts.len(), 2, "{train_log}");
+    assert!(!attempts[0].contains("--resume") && attempts[1].ends_with("--resume"));
+    let metrics_after = std::fs::read_to_string(seed0.join("run/metrics.jsonl")).expect("metrics");
+    let after: Vec<&str> = metrics_after.lines().collect();
+    assert_eq!(&after[..metrics_before.len()], &metrics_before[..]);
+    assert_eq!(step(&seed0.join("run")), 300);
+    assert!(seed0.join("results.json").is_file());
+}
+
+#[test]
+fn bad_sweep_files_exit_2_with_one_line() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dir.path().join("d.hdf5");
+    std::fs::write(&data, b"not read by the check").expect("write");
+    let good = format!(
+        "out = \"o\"\ndrop_rates = [0, 0.5]\nseeds = [0]\n\
+         [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{}\" }}\n\
+         [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\n\
+         [[algos]]\nlabel = \"TD3\"\nalgo = \"td3\"\npolicy = \"expert\"\n",
+        s(&data)
+    );
+    let path = dir.path().join("bad.toml");
+    let check = |text: &str, needle: &str| {
+        std::fs::write(&path, text).expect("write");
+        let out = d3d(&["sweep", "--config", s(&path), "--dry-run"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{needle}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+        assert!(err.contains(s(&path)), "names the file: {err}");
+        assert!(err.contains(needle), "`{needle}` not in: {err}");
+    };
+    std::fs::write(&path, &good).expect("write");
+    ok(&d3d(&["sweep", "--config", s(&path), "--dry-run"]));
+    check(&good.replace("out = \"o\"\n", ""), "key `out`: missing");
+    check(
+        &good.replace("algo = \"d3d\"", "algo = \"ppo\""),
+        "key `algos[0].algo`: unknown variant `ppo`",
+    );
+    check(
+        &good.replace(s(&data), "/nonexistent/x.hdf5"),
+        "key `tasks[0].datasets.random`: /nonexistent/x.hdf5: no such file",
+    );
+    check(
+        &good.replace("[0, 0.5]", "[0, \"half\"]"),
+        "key `drop_rates[1]`: invalid type: string \"half\"",
+    );
+    check(
+        &good.replace("[0, 0.5]", "[0, 1.0]"),
+        "key `drop_rates[1]`: 1 is outside [0, 1)",
+    );
+    check(
+        &good.replace("[0, 0.5]", "[-0.2]"),
+        "key `drop_rates[0]`: -0.2 is outside [0, 1)",
+    );
+    check(
+        &good.replace("preset = \"tiny\"", "presett = \"tiny\""),
+        "key `algos[0].presett`: unknown key",
+    );
+    check(
+        &good.replace("policy = \"expert\"\n", ""),
+        "key `algos[1].policy`: missing",
+    );
+    check(
+        &good.replace(
+            "preset = \"tiny\"",
+            "preset = \"tiny\"\npolicy = \"expert\"",
+        ),
+        "key `algos[0].policy`: only for algo = \"td3\"",
+    );
+    check(
+        &good.replace("Hopper-v4", "Hopper-v9"),
+        "key `tasks[0].env`: unknown env `Hopper-v9`",
+    );
+    check(&good.replace("seeds = [0]", "seeds = [0"), "line 4: ");
+    std::fs::remove_file(&path).expect("rm");
+    let out = d3d(&["sweep", "--config", s(&path)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read"));
+}
