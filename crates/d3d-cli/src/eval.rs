@@ -285,17 +285,73 @@ fn print_results(results: &[SettingResult]) {
     }
 }
 
-/// `d3d eval --run DIR`: D3D's Algorithm 1 per (drop rate, estimation), batched over episodes.
-fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
-    let device = crate::train_online::parse_device(&args.device)?;
-    let model =
-        D3dModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
-    let env_id = args.env.clone().unwrap_or_else(|| model.cfg.env.clone());
+/// Every drop rate with one agent that sees the last received observation at a dropped frame
+/// (`hold`), the episodes of a rate batched.
+fn run_rates(
+    args: &EvalArgs,
+    env_id: &str,
+    opts: &EnvOptions,
+    spec: &EnvSpec,
+    models: &[DropModel],
+    agent: &mut dyn Agent,
+    name: &str,
+) -> Result<Vec<SettingResult>> {
+    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
+    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
+    let mut results = Vec::new();
+    for model in models {
+        let rate = model.rate();
+        bar.set_message(format!("{} {name} μ={rate}", spec.id));
+        let mut envs = make_envs(env_id, opts, model, args.seed, args.episodes)?;
+        let episodes = run_episodes(&mut envs, agent, &seeds, |running| {
+            bar.inc(running as u64);
+        })?;
+        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
+    }
+    bar.finish_and_clear();
+    Ok(results)
+}
+
+/// `--json`: the results with what produced them (`extra`: the algorithm's own keys).
+fn write_results(
+    path: &Path,
+    args: &EvalArgs,
+    spec: &EnvSpec,
+    algo: &str,
+    extra: serde_json::Value,
+    results: &[SettingResult],
+) -> Result<()> {
+    let mut body = serde_json::json!({
+        "env": spec.id,
+        "algo": algo,
+        "label": args.label,
+        "dataset": args.dataset,
+        "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
+        "seed": args.seed,
+        "episodes": args.episodes,
+        "results": results,
+    });
+    if let (Some(b), serde_json::Value::Object(e)) = (body.as_object_mut(), extra) {
+        b.extend(e);
+    }
+    crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
+        .with_context(|| format!("--json {}", path.display()))
+}
+
+/// The env of a run folder's model: --env (which must be the run's own, its default) with the
+/// env options of the flags, checked against the model's dims.
+fn run_env(
+    args: &EvalArgs,
+    dir: &Path,
+    run_env: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(String, EnvOptions, EnvSpec)> {
+    let env_id = args.env.clone().unwrap_or_else(|| run_env.to_string());
     anyhow::ensure!(
-        env_id == model.cfg.env,
-        "--run {}: the run is for {}, not --env {env_id}",
-        dir.display(),
-        model.cfg.env
+        env_id == run_env,
+        "--run {}: the run is for {run_env}, not --env {env_id}",
+        dir.display()
     );
     let opts = EnvOptions {
         use_contact_forces: args.use_contact_forces,
@@ -305,15 +361,43 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
         .spec()
         .clone();
     anyhow::ensure!(
-        model.meta.obs_dim == spec.obs_dim && model.meta.act_dim == spec.act_dim,
-        "--run {}: the model has {}/{} obs/act dims, {} has {}/{}",
+        obs_dim == spec.obs_dim && act_dim == spec.act_dim,
+        "--run {}: the model has {obs_dim}/{act_dim} obs/act dims, {} has {}/{}",
         dir.display(),
-        model.meta.obs_dim,
-        model.meta.act_dim,
         spec.id,
         spec.obs_dim,
         spec.act_dim
     );
+    Ok((env_id, opts, spec))
+}
+
+/// libtorch's seed for the D3D sampler in one setting: a hash of (eval seed, drop rate,
+/// estimation), so every setting is reproducible on its own.
+fn setting_seed(seed: u64, rate: f64, estimation: &str) -> i64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    for b in rate
+        .to_bits()
+        .to_le_bytes()
+        .iter()
+        .chain(estimation.as_bytes())
+    {
+        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    (h & (i64::MAX as u64)) as i64
+}
+
+/// `d3d eval --run DIR`: D3D's Algorithm 1 per (drop rate, estimation), batched over episodes.
+fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
+    let device = crate::train_online::parse_device(&args.device)?;
+    let model =
+        D3dModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
+    let (env_id, opts, spec) = run_env(
+        args,
+        dir,
+        &model.cfg.env,
+        model.meta.obs_dim,
+        model.meta.act_dim,
+    )?;
     let mut model = model;
     if let Some(s) = &args.sampler {
         model.cfg.sampler.sampler = s.clone();
@@ -340,6 +424,9 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
             bar.set_message(format!("{} D3D {} μ={rate}", spec.id, est.name()));
             let mut envs = make_envs(&env_id, &opts, model, args.seed, args.episodes)?;
             let mut agent = D3dAgent::new(planner, est)?;
+            // the sampler's noise comes from libtorch's generator: seeded per setting, so a
+            // setting's result does not depend on which settings ran before it
+            tch::manual_seed(setting_seed(args.seed, rate, est.name()));
             let episodes = run_episodes(&mut envs, &mut agent, &seeds, |running| {
                 bar.inc(running as u64);
             })?;
@@ -361,22 +448,13 @@ fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
     );
     print_results(&results);
     if let Some(path) = &args.json {
-        let body = serde_json::json!({
-            "env": spec.id,
-            "algo": "d3d",
-            "label": args.label,
-            "dataset": args.dataset,
+        let extra = serde_json::json!({
             "run": dir.display().to_string(),
             "target_return": target_return,
             "sampler": sampler.sampler.to_string(),
             "warm_start": sampler.warm_start,
-            "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
-            "seed": args.seed,
-            "episodes": args.episodes,
-            "results": results,
         });
-        crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
-            .with_context(|| format!("--json {}", path.display()))?;
+        write_results(path, args, &spec, "d3d", extra, &results)?;
     }
     Ok(())
 }
@@ -421,46 +499,17 @@ fn run_dt(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, algo: Algo) -> Re
     let device = crate::train_online::parse_device(&args.device)?;
     let model =
         DtModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
-    let env_id = args.env.clone().unwrap_or_else(|| model.cfg.env.clone());
-    anyhow::ensure!(
-        env_id == model.cfg.env,
-        "--run {}: the run is for {}, not --env {env_id}",
-        dir.display(),
-        model.cfg.env
-    );
-    let opts = EnvOptions {
-        use_contact_forces: args.use_contact_forces,
-    };
-    let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
-        .context("--env")?
-        .spec()
-        .clone();
-    anyhow::ensure!(
-        model.meta.obs_dim == spec.obs_dim && model.meta.act_dim == spec.act_dim,
-        "--run {}: the model has {}/{} obs/act dims, {} has {}/{}",
-        dir.display(),
+    let (env_id, opts, spec) = run_env(
+        args,
+        dir,
+        &model.cfg.env,
         model.meta.obs_dim,
         model.meta.act_dim,
-        spec.id,
-        spec.obs_dim,
-        spec.act_dim
-    );
+    )?;
     let name = algo.name();
     let target_return = model.cfg.target_return;
     let mut agent = DtAgent::new(model);
-    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
-    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
-    let mut results = Vec::new();
-    for model in &models {
-        let rate = model.rate();
-        bar.set_message(format!("{} {name} μ={rate}", spec.id));
-        let mut envs = make_envs(&env_id, &opts, model, args.seed, args.episodes)?;
-        let episodes = run_episodes(&mut envs, &mut agent, &seeds, |running| {
-            bar.inc(running as u64);
-        })?;
-        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
-    }
-    bar.finish_and_clear();
+    let results = run_rates(args, &env_id, &opts, &spec, &models, &mut agent, name)?;
     println!(
         "{} — {name} run {}, target return {target_return}, {} episodes per rate, drop model {:?}",
         spec.id,
@@ -470,20 +519,11 @@ fn run_dt(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, algo: Algo) -> Re
     );
     print_results(&results);
     if let Some(path) = &args.json {
-        let body = serde_json::json!({
-            "env": spec.id,
-            "algo": name.to_lowercase(),
-            "label": args.label,
-            "dataset": args.dataset,
+        let extra = serde_json::json!({
             "run": dir.display().to_string(),
             "target_return": target_return,
-            "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
-            "seed": args.seed,
-            "episodes": args.episodes,
-            "results": results,
         });
-        crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
-            .with_context(|| format!("--json {}", path.display()))?;
+        write_results(path, args, &spec, &name.to_lowercase(), extra, &results)?;
     }
     Ok(())
 }
@@ -534,42 +574,23 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             spec.act_dim
         );
     }
+    let has_policy = policy.is_some();
     let mut agent: Box<dyn Agent> = match policy {
         Some(p) => Box::new(HoldLast::new(p)),
         None => Box::new(HoldLast::new(RandomAgent::new(&spec))),
     };
-    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
-    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
-    let mut results = Vec::new();
-    for model in models {
-        let rate = model.rate();
-        bar.set_message(format!("{} μ={rate}", spec.id));
-        let mut envs = make_envs(&env_id, &opts, &model, args.seed, args.episodes)?;
-        let episodes = run_episodes(&mut envs, agent.as_mut(), &seeds, |running| {
-            bar.inc(running as u64);
-        })?;
-        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
-    }
-    bar.finish_and_clear();
+    let name = if has_policy { "TD3" } else { "random" };
+    let results = run_rates(args, &env_id, &opts, &spec, &models, agent.as_mut(), name)?;
     println!(
         "{} — policy {}, {} episodes per rate, drop model {:?}",
         spec.id, args.policy, args.episodes, args.drops.drop_model
     );
     print_results(&results);
     if let Some(path) = &args.json {
-        let body = serde_json::json!({
-            "env": spec.id,
-            "algo": if policy_path.is_some() { "td3" } else { "random" },
-            "label": args.label,
-            "dataset": args.dataset,
+        let extra = serde_json::json!({
             "policy": policy_path.as_ref().map_or("random".to_string(), |p| p.display().to_string()),
-            "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
-            "seed": args.seed,
-            "episodes": args.episodes,
-            "results": results,
         });
-        crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
-            .with_context(|| format!("--json {}", path.display()))?;
+        write_results(path, args, &spec, &name.to_lowercase(), extra, &results)?;
     }
     Ok(())
 }

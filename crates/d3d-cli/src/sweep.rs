@@ -1349,7 +1349,7 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
         )
     })?;
     let mut log = EventLog::open(&sw.out.join("sweep.jsonl"))?;
-    let exe = std::env::current_exe().context("cannot find the d3d executable")?;
+    let exe = self_exe()?;
     log.log(
         "sweep",
         None,
@@ -1790,6 +1790,17 @@ fn markdown(r: &Report) -> String {
         }
     }
     s
+}
+
+/// The executable children run: this very binary. On Linux `/proc/self/exe`, which a child
+/// execs as the parent's own file even after a rebuild replaced (unlinked) it on disk, where
+/// `current_exe` would name a path that is gone (`... (deleted)`) or a newer build.
+fn self_exe() -> Result<PathBuf> {
+    let proc = Path::new("/proc/self/exe");
+    if proc.exists() {
+        return Ok(proc.to_path_buf());
+    }
+    std::env::current_exe().context("cannot find the d3d executable")
 }
 
 /// An algo's `runs` table: `"ENV/DATASET" = "RUN_DIR"`, each folder a `d3d train` run of

@@ -139,6 +139,28 @@ fn collect_train_resume_eval() {
         }
     }
 
+    // a setting's result does not depend on the settings evaluated before it
+    let alone = dir.path().join("alone.json");
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--drop-rates",
+        "0.5",
+        "--estimation",
+        "direct",
+        "--episodes",
+        "2",
+        "--json",
+        s(&alone),
+    ]));
+    let a = read_json(&alone);
+    assert_eq!(a["results"][0]["estimation"], "direct");
+    assert_eq!(
+        a["results"][0]["returns"], r[4]["returns"],
+        "μ 0.5 direct alone vs after four other settings"
+    );
+
     // --config: a run's config.toml, edited, as the starting point of another run
     let cfg_text = std::fs::read_to_string(run.join("config.toml")).expect("config");
     let custom = dir.path().join("custom.toml");

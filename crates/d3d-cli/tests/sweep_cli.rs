@@ -289,6 +289,40 @@ fn pretrained_runs_are_evaluated_not_trained() {
     }
 }
 
+/// A sweep whose binary is replaced on disk while it runs (a rebuild) still starts its later
+/// cells: its children run the parent's own file, not a path that is gone.
+#[test]
+fn sweep_survives_its_binary_being_replaced() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    // the copy sits beside the real binary, so its rpath finds the native libraries
+    let real = Path::new(env!("CARGO_BIN_EXE_d3d"));
+    let copy = real.with_file_name(format!("d3d-replaced-{}", std::process::id()));
+    std::fs::copy(real, &copy).expect("copy the binary");
+    let config = sweep_file(dir.path(), &data, 1, 200, false);
+    let child = Command::new(&copy)
+        .args(["sweep", "--config", s(&config)])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the sweep");
+    // gone once the first cell runs: later cells must still start
+    let out = dir.path().join("out");
+    let t0 = Instant::now();
+    while !out.join("sweep.jsonl").is_file() && t0.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::fs::remove_file(&copy).expect("remove the copy");
+    let done = child.wait_with_output().expect("wait");
+    ok(&done);
+    let ev = events(&out, 0);
+    assert_eq!(
+        ev.iter().filter(|e| e["event"] == "done").count(),
+        3,
+        "{ev:?}"
+    );
+}
+
 /// Whether process `pid` is gone (or a zombie: killed, not yet reaped).
 fn dead(pid: u64) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {

@@ -16,7 +16,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use crate::d3d::{read_config, D3dConfig, D3dModel, Losses, TrainData, CONFIG_FILE};
-use crate::online::{append_jsonl, run_err, truncate_jsonl, write_atomic, TrainError};
+use crate::online::{run_err, TrainError};
+use crate::run::RunFolder;
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -26,15 +27,6 @@ pub struct TrainProgress {
     pub losses: Losses,
     pub it_per_sec: f64,
 }
-
-/// Resume state (`state.json`).
-#[derive(serde::Serialize, serde::Deserialize)]
-struct ResumeState {
-    step: usize,
-    rng: ChaCha8Rng,
-}
-
-const STATE_FILE: &str = "state.json";
 
 /// The libtorch seed of training step `step` (diffusion steps, noise, condition dropout).
 fn step_seed(seed: u64, step: usize) -> i64 {
@@ -52,52 +44,22 @@ pub fn train_d3d(
     on_progress: &mut dyn FnMut(&TrainProgress),
 ) -> Result<D3dModel, TrainError> {
     cfg.validate()?;
-    std::fs::create_dir_all(dir).map_err(|e| run_err(dir, e))?;
-    let config_path = dir.join(CONFIG_FILE);
-    let metrics = dir.join("metrics.jsonl");
-    let state_path = dir.join(STATE_FILE);
+    let run = RunFolder::create(dir, CONFIG_FILE)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xd3d0_0000);
-    let mut model = if resume && state_path.is_file() {
+    let mut model = if run.resumable(resume) {
         let saved = read_config(dir)?;
         let same = D3dConfig {
             train_steps: cfg.train_steps,
             ..saved.clone()
         };
         if &same != cfg {
-            return Err(run_err(
-                &config_path,
-                format!(
-                    "the run folder holds a different run (env {}, seed {}, or other settings \
-                     differ); use another --out",
-                    saved.env, saved.seed
-                ),
-            ));
+            return Err(run.different_run(&saved.env, saved.seed));
         }
-        let text = std::fs::read_to_string(&state_path).map_err(|e| run_err(&state_path, e))?;
-        let st: ResumeState = serde_json::from_str(&text)
-            .map_err(|e| run_err(&state_path, format!("bad resume state ({e})")))?;
         let model = D3dModel::load(dir, device, true)?;
-        if model.step() != st.step {
-            return Err(run_err(
-                &state_path,
-                format!(
-                    "state at step {} but the model at step {}",
-                    st.step,
-                    model.step()
-                ),
-            ));
-        }
-        rng = st.rng;
-        truncate_jsonl(&metrics, st.step)?;
+        rng = run.resume_rng(model.step())?;
         model
-    } else if config_path.exists() && !resume {
-        return Err(run_err(
-            dir,
-            "already holds a run; pass --resume to continue it, or use another --out",
-        ));
     } else {
-        // a fresh run (or a resumed one killed before its first checkpoint)
-        truncate_jsonl(&metrics, 0)?;
+        run.start_fresh(resume)?;
         D3dModel::new(cfg, D3dModel::fit_meta(ds, cfg), device)?
     };
     if model.meta.obs_dim != ds.obs_dim || model.meta.act_dim != ds.act_dim {
@@ -110,10 +72,7 @@ pub fn train_d3d(
         ));
     }
     model.cfg.train_steps = cfg.train_steps;
-    write_atomic(
-        &config_path,
-        &toml::to_string(cfg).map_err(|e| run_err(&config_path, e))?,
-    )?;
+    run.write_config(cfg)?;
     let data = TrainData::new(ds, cfg, &model.meta.normalizer, device)?;
 
     let mut sum = Losses::default();
@@ -138,29 +97,19 @@ pub fn train_d3d(
         if step.is_multiple_of(cfg.log_every.max(1)) || last {
             let dt = t_log.elapsed().as_secs_f64();
             progress.it_per_sec = n_sum as f64 / dt.max(1e-9);
-            append_jsonl(
-                &metrics,
-                &serde_json::json!({
+            run.log(&serde_json::json!({
                     "step": step,
                     "loss/diffusion": sum.diffusion / n_sum as f64,
                     "loss/inverse": sum.inverse / n_sum as f64,
                     "time/it_per_sec": progress.it_per_sec,
-                }),
-            )?;
+            }))?;
             sum = Losses::default();
             n_sum = 0;
             t_log = Instant::now();
         }
         if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
             model.save(dir)?;
-            let st = ResumeState {
-                step,
-                rng: rng.clone(),
-            };
-            write_atomic(
-                &state_path,
-                &serde_json::to_string(&st).map_err(|e| run_err(&state_path, e))?,
-            )?;
+            run.checkpoint(step, &rng)?;
         }
         on_progress(&progress);
     }

@@ -18,7 +18,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use crate::dt::{DtConfig, DtData, DtModel, CONFIG_FILE};
-use crate::online::{append_jsonl, run_err, truncate_jsonl, write_atomic, TrainError};
+use crate::online::{run_err, TrainError};
+use crate::run::RunFolder;
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -30,14 +31,6 @@ pub struct DtProgress {
     pub finetuning: bool,
     pub it_per_sec: f64,
 }
-
-#[derive(serde::Serialize, serde::Deserialize)]
-struct ResumeState {
-    step: usize,
-    rng: ChaCha8Rng,
-}
-
-const STATE_FILE: &str = "state.json";
 
 /// The libtorch seed of training step `step` (dropout).
 fn step_seed(seed: u64, step: usize) -> i64 {
@@ -63,13 +56,10 @@ pub fn train_dt(
     on_progress: &mut dyn FnMut(&DtProgress),
 ) -> Result<DtModel, TrainError> {
     cfg.validate()?;
-    std::fs::create_dir_all(dir).map_err(|e| run_err(dir, e))?;
-    let config_path = dir.join(CONFIG_FILE);
-    let metrics = dir.join("metrics.jsonl");
-    let state_path = dir.join(STATE_FILE);
+    let run = RunFolder::create(dir, CONFIG_FILE)?;
     let data = DtData::new(ds, cfg, device)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xd7d7_0000);
-    let mut model = if resume && state_path.is_file() {
+    let mut model = if run.resumable(resume) {
         let saved = read_config(dir)?;
         let same = DtConfig {
             train_steps: cfg.train_steps,
@@ -77,29 +67,9 @@ pub fn train_dt(
             ..saved.clone()
         };
         if &same != cfg {
-            return Err(run_err(
-                &config_path,
-                format!(
-                    "the run folder holds a different run (env {}, seed {}, or other settings \
-                     differ); use another --out",
-                    saved.env, saved.seed
-                ),
-            ));
+            return Err(run.different_run(&saved.env, saved.seed));
         }
-        let text = std::fs::read_to_string(&state_path).map_err(|e| run_err(&state_path, e))?;
-        let st: ResumeState = serde_json::from_str(&text)
-            .map_err(|e| run_err(&state_path, format!("bad resume state ({e})")))?;
         let model = DtModel::load(dir, device, true)?;
-        if model.step() != st.step {
-            return Err(run_err(
-                &state_path,
-                format!(
-                    "state at step {} but the model at step {}",
-                    st.step,
-                    model.step()
-                ),
-            ));
-        }
         let fresh = data.meta();
         if model.meta.obs_dim != fresh.obs_dim
             || model.meta.act_dim != fresh.act_dim
@@ -114,32 +84,25 @@ pub fn train_dt(
         }
         if model.meta.finetuning && cfg.train_steps != saved.train_steps {
             return Err(run_err(
-                &config_path,
+                &run.config,
                 format!(
                     "the run is fine-tuning already (step {} of {} + {}); its masked-training \
                      steps cannot change now",
-                    st.step, saved.train_steps, saved.finetune_steps
+                    model.step(),
+                    saved.train_steps,
+                    saved.finetune_steps
                 ),
             ));
         }
-        rng = st.rng;
-        truncate_jsonl(&metrics, st.step)?;
+        rng = run.resume_rng(model.step())?;
         model
-    } else if config_path.exists() && !resume {
-        return Err(run_err(
-            dir,
-            "already holds a run; pass --resume to continue it, or use another --out",
-        ));
     } else {
-        truncate_jsonl(&metrics, 0)?;
+        run.start_fresh(resume)?;
         DtModel::new(cfg, data.meta(), device)?
     };
     model.cfg.train_steps = cfg.train_steps;
     model.cfg.finetune_steps = cfg.finetune_steps;
-    write_atomic(
-        &config_path,
-        &toml::to_string(cfg).map_err(|e| run_err(&config_path, e))?,
-    )?;
+    run.write_config(cfg)?;
     let total = cfg.train_steps + cfg.finetune_steps;
     let (mut sum, mut n_sum) = (0.0, 0usize);
     let mut t_log = Instant::now();
@@ -170,30 +133,20 @@ pub fn train_dt(
         if step.is_multiple_of(cfg.log_every.max(1)) || last {
             let dt = t_log.elapsed().as_secs_f64();
             progress.it_per_sec = n_sum as f64 / dt.max(1e-9);
-            append_jsonl(
-                &metrics,
-                &serde_json::json!({
+            run.log(&serde_json::json!({
                     "step": step,
                     "phase": if model.meta.finetuning { "finetune" } else { "train" },
                     "loss/action": sum / n_sum as f64,
                     "lr": lr,
                     "time/it_per_sec": progress.it_per_sec,
-                }),
-            )?;
+            }))?;
             sum = 0.0;
             n_sum = 0;
             t_log = Instant::now();
         }
         if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
             model.save(dir)?;
-            let st = ResumeState {
-                step,
-                rng: rng.clone(),
-            };
-            write_atomic(
-                &state_path,
-                &serde_json::to_string(&st).map_err(|e| run_err(&state_path, e))?,
-            )?;
+            run.checkpoint(step, &rng)?;
         }
         on_progress(&progress);
     }

@@ -30,6 +30,7 @@ pub mod mlp;
 pub mod online;
 pub mod policy;
 pub mod replay;
+mod run;
 pub mod td3;
 pub mod unet;
 

@@ -1,0 +1,108 @@
+//! The folder of an offline training run (D3D, DT, DeFog): `config.toml`, `metrics.jsonl`
+//! (one JSON line per logging interval) and, at every checkpoint, `state.json` (the step and
+//! the data-sampling RNG), written atomically after the model's own files, so a folder always
+//! holds a consistent checkpoint to resume from.
+
+use std::path::{Path, PathBuf};
+
+use rand_chacha::ChaCha8Rng;
+
+use crate::online::{append_jsonl, run_err, truncate_jsonl, write_atomic, TrainError};
+
+/// `state.json`: where a resumed run continues.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ResumeState {
+    step: usize,
+    rng: ChaCha8Rng,
+}
+
+/// The paths of a run folder and what the training loops do with them.
+pub(crate) struct RunFolder {
+    pub dir: PathBuf,
+    pub config: PathBuf,
+    metrics: PathBuf,
+    state: PathBuf,
+}
+
+impl RunFolder {
+    /// The folder `dir` (created if needed), its config file named `config_file`.
+    pub fn create(dir: &Path, config_file: &str) -> Result<Self, TrainError> {
+        std::fs::create_dir_all(dir).map_err(|e| run_err(dir, e))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            config: dir.join(config_file),
+            metrics: dir.join("metrics.jsonl"),
+            state: dir.join("state.json"),
+        })
+    }
+
+    /// `resume` was asked for and there is a checkpoint to continue.
+    pub fn resumable(&self, resume: bool) -> bool {
+        resume && self.state.is_file()
+    }
+
+    /// A fresh run: refused where a run already is and `resume` was not asked for (a resumed
+    /// run killed before its first checkpoint starts afresh); clears old metrics.
+    pub fn start_fresh(&self, resume: bool) -> Result<(), TrainError> {
+        if self.config.exists() && !resume {
+            return Err(run_err(
+                &self.dir,
+                "already holds a run; pass --resume to continue it, or use another --out",
+            ));
+        }
+        truncate_jsonl(&self.metrics, 0)
+    }
+
+    /// The error for a resume whose config is not the saved run's.
+    pub fn different_run(&self, env: &str, seed: u64) -> TrainError {
+        run_err(
+            &self.config,
+            format!(
+                "the run folder holds a different run (env {env}, seed {seed}, or other settings \
+                 differ); use another --out"
+            ),
+        )
+    }
+
+    /// The data RNG of the last checkpoint, which must be at `model_step`; metrics past it
+    /// are dropped (they are logged again).
+    pub fn resume_rng(&self, model_step: usize) -> Result<ChaCha8Rng, TrainError> {
+        let text = std::fs::read_to_string(&self.state).map_err(|e| run_err(&self.state, e))?;
+        let st: ResumeState = serde_json::from_str(&text)
+            .map_err(|e| run_err(&self.state, format!("bad resume state ({e})")))?;
+        if model_step != st.step {
+            return Err(run_err(
+                &self.state,
+                format!(
+                    "state at step {} but the model at step {model_step}",
+                    st.step
+                ),
+            ));
+        }
+        truncate_jsonl(&self.metrics, st.step)?;
+        Ok(st.rng)
+    }
+
+    /// Writes the run's config.
+    pub fn write_config(&self, cfg: &impl serde::Serialize) -> Result<(), TrainError> {
+        let text = toml::to_string(cfg).map_err(|e| run_err(&self.config, e))?;
+        write_atomic(&self.config, &text)
+    }
+
+    /// Appends a metrics line.
+    pub fn log(&self, value: &serde_json::Value) -> Result<(), TrainError> {
+        append_jsonl(&self.metrics, value)
+    }
+
+    /// Marks the model files just written as the checkpoint of `step` (call after them).
+    pub fn checkpoint(&self, step: usize, rng: &ChaCha8Rng) -> Result<(), TrainError> {
+        let st = ResumeState {
+            step,
+            rng: rng.clone(),
+        };
+        write_atomic(
+            &self.state,
+            &serde_json::to_string(&st).map_err(|e| run_err(&self.state, e))?,
+        )
+    }
+}
