@@ -245,10 +245,12 @@ pub(crate) fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path
         .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
     // draw into a temp file beside the target, then rename
-    let tmp = tempfile::Builder::new()
-        .suffix(&format!(".{}", ext.clone().unwrap_or_default()))
-        .tempfile_in(dir)
-        .with_context(|| format!("--out {o}"))?;
+    let tmp = d3d_core::fsx::temp_in(
+        dir,
+        ".tmp",
+        &format!(".{}", ext.clone().unwrap_or_default()),
+    )
+    .with_context(|| format!("--out {o}"))?;
     let size = (960, 640);
     match ext.as_deref() {
         Some("png") => draw(

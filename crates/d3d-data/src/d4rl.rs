@@ -132,13 +132,8 @@ pub fn write_d4rl(path: impl AsRef<Path>, dataset: &Dataset) -> Result<(), DataE
         _ => Path::new("."),
     };
     let prefix = format!(".{}.", name.to_string_lossy());
-    let mut builder = tempfile::Builder::new();
-    builder.prefix(&prefix).suffix(".tmp");
-    // Temporary files are private (0600); the dataset gets the mode of any new file (umask).
-    #[cfg(unix)]
-    builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
-    let tmp = builder
-        .tempfile_in(dir)
+    // the dataset gets the mode of any new file (umask), not a temp file's 0600
+    let tmp = d3d_core::fsx::temp_in(dir, &prefix, ".tmp")
         .map_err(|e| {
             fail(DataErrorKind::Io(format!(
                 "cannot create a temporary file in {}: {e}",

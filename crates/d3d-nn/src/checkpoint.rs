@@ -30,10 +30,8 @@ pub fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), NnEr
         _ => Path::new("."),
     };
     std::fs::create_dir_all(dir).map_err(|e| NnError::file(dir, e))?;
-    let tmp = tempfile::Builder::new()
-        .suffix(".safetensors")
-        .tempfile_in(dir)
-        .map_err(|e| NnError::file(dir, e))?;
+    let tmp =
+        d3d_core::fsx::temp_in(dir, ".tmp", ".safetensors").map_err(|e| NnError::file(dir, e))?;
     Tensor::write_safetensors(named, tmp.path()).map_err(|e| NnError::file(path, e))?;
     tmp.persist(path).map_err(|e| NnError::file(path, e))?;
     Ok(())
