@@ -133,23 +133,30 @@ trait RunConfig: serde::de::DeserializeOwned {
     fn check(&self, algo: Algo) -> Result<()>;
 }
 
+/// The accessors of a config with `env`, `preset`, `seed` and `train_steps` fields.
+macro_rules! run_config_fields {
+    () => {
+        fn env(&self) -> &str {
+            &self.env
+        }
+        fn preset(&self) -> Preset {
+            self.preset
+        }
+        fn seed(&self) -> u64 {
+            self.seed
+        }
+        fn set_seed(&mut self, seed: u64) {
+            self.seed = seed;
+        }
+        fn set_steps(&mut self, steps: usize) {
+            self.train_steps = steps;
+        }
+    };
+}
+
 impl RunConfig for D3dConfig {
     const WHAT: &'static str = "D3D";
-    fn env(&self) -> &str {
-        &self.env
-    }
-    fn preset(&self) -> Preset {
-        self.preset
-    }
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-    fn set_seed(&mut self, seed: u64) {
-        self.seed = seed;
-    }
-    fn set_steps(&mut self, steps: usize) {
-        self.train_steps = steps;
-    }
+    run_config_fields!();
     fn read_run(dir: &Path) -> Result<Self> {
         Ok(read_config(dir)?)
     }
@@ -160,21 +167,7 @@ impl RunConfig for D3dConfig {
 
 impl RunConfig for DtConfig {
     const WHAT: &'static str = "DT/DeFog";
-    fn env(&self) -> &str {
-        &self.env
-    }
-    fn preset(&self) -> Preset {
-        self.preset
-    }
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-    fn set_seed(&mut self, seed: u64) {
-        self.seed = seed;
-    }
-    fn set_steps(&mut self, steps: usize) {
-        self.train_steps = steps;
-    }
+    run_config_fields!();
     fn read_run(dir: &Path) -> Result<Self> {
         Ok(d3d_nn::dt_train::read_config(dir)?)
     }

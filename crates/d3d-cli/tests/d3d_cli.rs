@@ -4,42 +4,9 @@
 //! checkpoint, a dataset of the wrong dims, an out-of-range target return) exit 2 with one line.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn d3d(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3d"))
-        .args(args)
-        .output()
-        .expect("run d3d")
-}
-
-fn ok(out: &Output) {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-fn fails(out: &Output, needle: &str) {
-    assert_eq!(
-        out.status.code(),
-        Some(2),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
-    assert!(err.contains(needle), "`{needle}` not in: {err}");
-}
-
-fn read_json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
+mod common;
+use common::*;
 
 fn steps_of(metrics: &Path) -> Vec<u64> {
     std::fs::read_to_string(metrics)

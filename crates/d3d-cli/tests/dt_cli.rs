@@ -5,34 +5,9 @@
 //! algorithm exit 2 with one line.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn d3d(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3d"))
-        .args(args)
-        .output()
-        .expect("run d3d")
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn fails(out: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
-    assert!(err.contains(needle), "`{needle}` not in: {err}");
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
+mod common;
+use common::*;
 
 fn phases(metrics: &Path) -> Vec<(u64, String)> {
     std::fs::read_to_string(metrics)

@@ -8,32 +8,11 @@
 //! dt_cli.rs; here it is the pretrained run.)
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn d3d(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3d"))
-        .args(args)
-        .output()
-        .expect("run d3d")
-}
-
-fn ok(out: &Output) {
-    assert!(
-        out.status.success(),
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
-
-fn read_json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
-}
+mod common;
+use common::*;
 
 /// A random Hopper-v4 dataset of 2000 transitions.
 fn dataset(dir: &Path) -> PathBuf {

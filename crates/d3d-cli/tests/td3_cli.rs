@@ -3,22 +3,10 @@
 //! last checkpoint after a stop, and `d3d eval` runs a saved policy under drops; `--save-replay`
 //! writes every transition of a run as a D4RL dataset and refuses runs whose buffer lost some.
 
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn d3d(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d3d"))
-        .args(args)
-        .output()
-        .expect("run d3d")
-}
-
-fn ok(out: &Output) {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
+mod common;
+use common::*;
 
 fn lines(path: &std::path::Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)

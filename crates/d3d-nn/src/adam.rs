@@ -224,14 +224,7 @@ mod tests {
     #[test]
     fn adamw_matches_libtorchs() {
         for clip in [None, Some(0.05)] {
-            tch::manual_seed(5);
-            let ours_vs = VarStore::new(Device::Cpu);
-            let a = ours_vs.root().randn("a", &[7, 5], 0.0, 1.0);
-            let b = ours_vs.root().randn("b", &[5], 0.0, 1.0);
-            let mut ref_vs = VarStore::new(Device::Cpu);
-            let ra = ref_vs.root().zeros("a", &[7, 5]);
-            let rb = ref_vs.root().zeros("b", &[5]);
-            ref_vs.copy(&ours_vs).expect("copy");
+            let (ours_vs, a, b, ref_vs, ra, rb, x) = problem();
             let a0 = a.copy();
             let wd = 0.3;
             let mut ours = Adam::new(&ours_vs, |_, _| true);
@@ -241,8 +234,7 @@ mod tests {
             }
             .build(&ref_vs, 1e-2)
             .expect("adamw");
-            let x = Tensor::randn([11, 7], (Kind::Float, Device::Cpu));
-            let loss = |a: &Tensor, b: &Tensor| (x.matmul(a) + b).tanh().square().sum(Kind::Float);
+            let loss = |a: &Tensor, b: &Tensor| loss(&x, a, b);
             for i in 0..20 {
                 let lr = 1e-2 * ((i + 1) as f64 / 5.0).min(1.0);
                 ours.zero_grad();

@@ -360,35 +360,31 @@ impl DtConfig {
     }
 }
 
-/// Linear with `nn.MultiheadAttention`'s in-projection initialisation: Xavier-uniform weight
-/// over the whole [out, in] matrix, zero bias.
-fn xavier_linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let b = (6.0 / (in_dim + out_dim) as f64).sqrt();
+/// A Linear with U(−bound, bound) weights and zero bias (`nn.MultiheadAttention`'s layers).
+fn uniform_linear(p: nn::Path, in_dim: i64, out_dim: i64, bound: f64) -> nn::Linear {
     nn::linear(
         p,
         in_dim,
         out_dim,
         nn::LinearConfig {
-            ws_init: nn::Init::Uniform { lo: -b, up: b },
+            ws_init: nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
             bs_init: Some(nn::Init::Const(0.0)),
             bias: true,
         },
     )
 }
 
-/// `nn.MultiheadAttention`'s out-projection: PyTorch's Linear weight, zero bias.
+/// `nn.MultiheadAttention`'s in-projection: Xavier-uniform over the whole [out, in] matrix.
+fn xavier_linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
+    uniform_linear(p, in_dim, out_dim, (6.0 / (in_dim + out_dim) as f64).sqrt())
+}
+
+/// `nn.MultiheadAttention`'s out-projection: PyTorch's Linear weight bound 1/√in.
 fn out_linear(p: nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let b = 1.0 / (in_dim.max(1) as f64).sqrt();
-    nn::linear(
-        p,
-        in_dim,
-        out_dim,
-        nn::LinearConfig {
-            ws_init: nn::Init::Uniform { lo: -b, up: b },
-            bs_init: Some(nn::Init::Const(0.0)),
-            bias: true,
-        },
-    )
+    uniform_linear(p, in_dim, out_dim, 1.0 / (in_dim.max(1) as f64).sqrt())
 }
 
 /// One pre-LN GPT block.
