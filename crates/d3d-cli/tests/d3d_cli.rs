@@ -24,18 +24,7 @@ fn steps_of(metrics: &Path) -> Vec<u64> {
 #[test]
 fn collect_train_resume_eval() {
     let dir = tempfile::tempdir().expect("tmp");
-    let data = dir.path().join("hopper-random.hdf5");
-    ok(&d3d(&[
-        "collect",
-        "--env",
-        "Hopper-v4",
-        "--policy",
-        "random",
-        "--transitions",
-        "3000",
-        "--out",
-        s(&data),
-    ]));
+    let data = random_hopper(dir.path(), 3000);
     let run = dir.path().join("run");
     let train = |steps: &str, extra: &[&str]| {
         let mut a = vec![

@@ -27,20 +27,7 @@ fn phases(metrics: &Path) -> Vec<(u64, String)> {
 #[test]
 fn train_resume_eval_dt_and_defog() {
     let dir = tempfile::tempdir().expect("tmp");
-    let data = dir.path().join("hopper-random.hdf5");
-    ok(&d3d(&[
-        "collect",
-        "--env",
-        "Hopper-v4",
-        "--policy",
-        "random",
-        "--transitions",
-        "3000",
-        "--seed",
-        "0",
-        "--out",
-        s(&data),
-    ]));
+    let data = random_hopper(dir.path(), 3000);
     for algo in ["dt", "defog"] {
         let run = dir.path().join(algo);
         let train = |steps: &str, resume: bool| {

@@ -16,21 +16,7 @@ use common::*;
 
 /// A random Hopper-v4 dataset of 2000 transitions.
 fn dataset(dir: &Path) -> PathBuf {
-    let data = dir.join("hopper-random.hdf5");
-    ok(&d3d(&[
-        "collect",
-        "--env",
-        "Hopper-v4",
-        "--policy",
-        "random",
-        "--transitions",
-        "2000",
-        "--seed",
-        "0",
-        "--out",
-        s(&data),
-    ]));
-    data
+    random_hopper(dir, 2000)
 }
 
 /// The events of `sweep.jsonl` after its `nth` (0-based) `sweep` event, up to the next one.

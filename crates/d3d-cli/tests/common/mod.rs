@@ -38,3 +38,23 @@ pub fn read_json(p: &Path) -> serde_json::Value {
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
+
+/// A random-policy Hopper-v4 dataset of `n` transitions (seed 0) in `dir`.
+pub fn random_hopper(dir: &Path, n: usize) -> std::path::PathBuf {
+    let data = dir.join("hopper-random.hdf5");
+    let n = n.to_string();
+    ok(&d3d(&[
+        "collect",
+        "--env",
+        "Hopper-v4",
+        "--policy",
+        "random",
+        "--transitions",
+        &n,
+        "--seed",
+        "0",
+        "--out",
+        s(&data),
+    ]));
+    data
+}
