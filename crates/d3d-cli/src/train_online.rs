@@ -66,15 +66,34 @@ pub struct Td3Args {
 
 /// Parses `--device auto|cpu|cuda[:N]`.
 pub fn parse_device(s: &str) -> Result<tch::Device> {
-    Ok(match s {
-        "cpu" => tch::Device::Cpu,
-        "auto" => tch::Device::cuda_if_available(),
-        "cuda" => tch::Device::Cuda(0),
+    let n = match s {
+        "cpu" => return Ok(tch::Device::Cpu),
+        "auto" => return Ok(tch::Device::cuda_if_available()),
+        "cuda" => 0,
         other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
-            Some(Ok(n)) => tch::Device::Cuda(n),
+            Some(Ok(n)) => n,
             _ => anyhow::bail!("--device: expected auto, cpu, cuda or cuda:N, got `{s}`"),
         },
-    })
+    };
+    // libtorch panics later (deep in a tensor op) on a device it does not have: check here
+    let count = if tch::Cuda::is_available() {
+        tch::Cuda::device_count().max(0) as usize
+    } else {
+        0
+    };
+    anyhow::ensure!(
+        n < count,
+        "--device {s}: {}; use --device cpu or auto (`make build-cuda` builds d3d with CUDA)",
+        if count == 0 {
+            "no CUDA device here (a CPU-only build of d3d, or no NVIDIA GPU/driver)".to_string()
+        } else {
+            format!(
+                "only {count} CUDA device(s) here (cuda:0 to cuda:{})",
+                count - 1
+            )
+        }
+    );
+    Ok(tch::Device::Cuda(n))
 }
 
 pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {

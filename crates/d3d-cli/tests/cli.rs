@@ -180,6 +180,26 @@ fn unknown_env_is_rejected() {
     );
 }
 
+/// A CUDA device that is not there is a one-line error naming --device, not a libtorch panic
+/// (cuda:99: no machine has it; on a CPU-only build every cuda device is refused).
+#[test]
+fn missing_cuda_device_is_rejected() {
+    for cmd in [
+        &[
+            "eval",
+            "--env",
+            "Hopper-v4",
+            "--episodes",
+            "1",
+            "--device",
+            "cuda:99",
+        ][..],
+        &["bench", "d3d", "--iters", "1", "--device", "cuda:99"][..],
+    ] {
+        assert_bad_input(&d3d(cmd), &["--device cuda:99", "CUDA"]);
+    }
+}
+
 #[test]
 fn plot_writes_png_and_svg_and_rejects_bad_input() {
     let dir = tempfile::tempdir().expect("tmp");
