@@ -387,8 +387,7 @@ fn setting_seed(seed: u64, rate: f64, estimation: &str) -> i64 {
 }
 
 /// `d3d eval --run DIR`: D3D's Algorithm 1 per (drop rate, estimation), batched over episodes.
-fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>) -> Result<()> {
-    let device = crate::train_online::parse_device(&args.device)?;
+fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, device: tch::Device) -> Result<()> {
     let model =
         D3dModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
     let (env_id, opts, spec) = run_env(
@@ -488,7 +487,13 @@ pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
 /// `d3d eval --run DIR` of a DT / DeFog run: the batched agent sees the last received
 /// observation at a dropped frame (DeFog also the drop span); its return-to-go falls only by
 /// the rewards delivered.
-fn run_dt(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, algo: Algo) -> Result<()> {
+fn run_dt(
+    args: &EvalArgs,
+    dir: &Path,
+    models: Vec<DropModel>,
+    algo: Algo,
+    device: tch::Device,
+) -> Result<()> {
     anyhow::ensure!(
         args.target_return.is_none() && args.sampler.is_none() && args.warm_start.is_none(),
         "--target-return/--sampler/--warm-start: D3D's; the {} run in {} conditions on its \
@@ -496,7 +501,6 @@ fn run_dt(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, algo: Algo) -> Re
         algo.name(),
         dir.display()
     );
-    let device = crate::train_online::parse_device(&args.device)?;
     let model =
         DtModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
     let (env_id, opts, spec) = run_env(
@@ -540,8 +544,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     if let Some(dir) = &args.run {
         return match run_kind(dir).with_context(|| format!("--run {}", dir.display()))? {
-            Algo::D3d => run_d3d(args, dir, models),
-            algo => run_dt(args, dir, models, algo),
+            Algo::D3d => run_d3d(args, dir, models, device),
+            algo => run_dt(args, dir, models, algo, device),
         };
     }
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
