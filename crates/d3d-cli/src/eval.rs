@@ -186,7 +186,7 @@ pub struct EvalArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// A run folder of `d3d train` (D3D, DT or DeFog) to evaluate instead of --policy.
+    /// A run folder of `d3d train` (D3D, DT, DeFog or BC) to evaluate instead of --policy.
     #[arg(long, conflicts_with = "policy")]
     run: Option<PathBuf>,
     /// D3D with --run: comma-separated estimation modes, each evaluated at every drop rate.
@@ -469,7 +469,9 @@ pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
     })?;
     let table: toml::Table =
         toml::from_str(&text).with_context(|| format!("{}: not a run config", path.display()))?;
-    if table.contains_key("horizon") && table.contains_key("diffusion_steps") {
+    if table.get("algo").and_then(toml::Value::as_str) == Some("bc") {
+        Ok(Algo::Bc)
+    } else if table.contains_key("horizon") && table.contains_key("diffusion_steps") {
         Ok(Algo::D3d)
     } else if table.contains_key("context") {
         Ok(match table.get("drop_span_embedding") {
@@ -477,10 +479,7 @@ pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
             _ => Algo::Dt,
         })
     } else {
-        anyhow::bail!(
-            "{}: neither a D3D nor a DT/DeFog run config",
-            path.display()
-        )
+        anyhow::bail!("{}: not a D3D, DT/DeFog or BC run config", path.display())
     }
 }
 
@@ -545,14 +544,43 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     if let Some(dir) = &args.run {
         return match run_kind(dir).with_context(|| format!("--run {}", dir.display()))? {
             Algo::D3d => run_d3d(args, dir, models, device),
+            Algo::Bc => {
+                anyhow::ensure!(
+                    args.target_return.is_none()
+                        && args.sampler.is_none()
+                        && args.warm_start.is_none(),
+                    "--target-return/--sampler/--warm-start: D3D's; {} is a BC run",
+                    dir.display()
+                );
+                let policy = dir.join(d3d_nn::bc::POLICY_FILE);
+                run_policy(args, models, device, Some(policy), Some(dir))
+            }
             algo => run_dt(args, dir, models, algo, device),
         };
     }
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
     let policy_path = resolve_policy(&args.policy, &env_guess);
+    run_policy(args, models, device, policy_path, None)
+}
+
+/// A frozen actor (`policy_path`: a TD3 policy, or the policy of the BC run `bc_run`) or the
+/// random agent, holding the last received observation at a dropped frame.
+fn run_policy(
+    args: &EvalArgs,
+    models: Vec<DropModel>,
+    device: tch::Device,
+    policy_path: Option<PathBuf>,
+    bc_run: Option<&Path>,
+) -> Result<()> {
+    let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
+    let flag = if bc_run.is_some() {
+        "--run"
+    } else {
+        "--policy"
+    };
     let policy = policy_path
         .as_deref()
-        .map(|p| ActorPolicy::load(p, device).with_context(|| format!("--policy {}", p.display())))
+        .map(|p| ActorPolicy::load(p, device).with_context(|| format!("{flag} {}", p.display())))
         .transpose()?;
     let env_id = match (&args.env, &policy) {
         (Some(e), _) => e.clone(),
@@ -569,7 +597,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     if let Some(p) = &policy {
         anyhow::ensure!(
             p.meta.obs_dim == spec.obs_dim && p.meta.act_dim == spec.act_dim,
-            "--policy: made for {} ({}/{} dims), not {} ({}/{})",
+            "{flag}: made for {} ({}/{} dims), not {} ({}/{})",
             p.meta.env,
             p.meta.obs_dim,
             p.meta.act_dim,
@@ -583,17 +611,29 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         Some(p) => Box::new(HoldLast::new(p)),
         None => Box::new(HoldLast::new(RandomAgent::new(&spec))),
     };
-    let name = if has_policy { "TD3" } else { "random" };
+    let name = match (bc_run, has_policy) {
+        (Some(_), _) => "BC",
+        (None, true) => "TD3",
+        (None, false) => "random",
+    };
     let results = run_rates(args, &env_id, &opts, &spec, &models, agent.as_mut(), name)?;
     println!(
-        "{} — policy {}, {} episodes per rate, drop model {:?}",
-        spec.id, args.policy, args.episodes, args.drops.drop_model
+        "{} — {name} policy {}, {} episodes per rate, drop model {:?}",
+        spec.id,
+        policy_path
+            .as_ref()
+            .map_or("random".to_string(), |p| p.display().to_string()),
+        args.episodes,
+        args.drops.drop_model
     );
     print_results(&results);
     if let Some(path) = &args.json {
-        let extra = serde_json::json!({
+        let mut extra = serde_json::json!({
             "policy": policy_path.as_ref().map_or("random".to_string(), |p| p.display().to_string()),
         });
+        if let (Some(dir), Some(m)) = (bc_run, extra.as_object_mut()) {
+            m.insert("run".into(), dir.display().to_string().into());
+        }
         write_results(path, args, &spec, &name.to_lowercase(), extra, &results)?;
     }
     Ok(())

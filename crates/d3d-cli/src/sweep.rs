@@ -30,9 +30,12 @@
 //! policy = "expert"                # td3 only, required: expert | medium (policies/ENV/) or a
 //!                                  # policy file
 //! runs = { "Hopper-v4/medium-expert" = "policies/Hopper-v4/d3d-cpu" }
-//!                                  # d3d/dt/defog, optional, instead of preset/steps: runs
-//!                                  # trained already, "ENV/DATASET" = run folder; each is
-//!                                  # evaluated (one cell, whatever the seeds), none trained
+//!                                  # d3d/dt/defog, optional: runs trained already,
+//!                                  # "ENV/DATASET" = run folder; each is evaluated, not
+//!                                  # trained. Without `preset` the algo has no other cells
+//!                                  # (a run is one cell whatever the seeds); with `preset` a
+//!                                  # run stands for the training seed in its config.toml and
+//!                                  # the sweep trains the other seeds
 //! ```
 //! Unknown keys, a missing required key, a dataset or policy file that is not there, a drop
 //! rate that is not a number or is outside [0, 1), duplicate labels, envs, seeds or rates are
@@ -46,9 +49,11 @@
 //! seed, so it is one cell per task, `<out>/<env>/<label>/results.json` (with `eval.log`),
 //! shown in every dataset's table and figure of that task (the paper: "TD3 [is an] online
 //! algorithm, so [its] performance does not change with the dataset in the same task"). An
-//! algo with `runs` is evaluated only too: one cell per listed (env, dataset),
+//! algo's `runs` are evaluated only too: one cell per listed (env, dataset),
 //! `<out>/<env>/<dataset>/<label>/pretrained/` (`results.json`, `eval.log`), evaluating the
-//! given run folder (never written to); it counts as one seed.
+//! given run folder (never written to); it counts as one seed. An algo with both `runs` and
+//! `preset` has trained cells too, for each seed of the sweep that the (env, dataset)'s run
+//! was not trained with (e.g. the shipped seed-0 model plus trained seeds 1 and 2).
 //! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
 //! datasets and algos of the first seed before any of the second), so the tables fill in early.
 //!
@@ -230,12 +235,21 @@ struct PretrainedRun {
     env: String,
     dataset: String,
     dir: PathBuf,
+    /// The training seed in the run's config.toml.
+    seed: Option<u64>,
 }
 
 impl AlgoSpec {
-    /// Trains its cells (a trained algo without `runs`).
+    /// Trains cells: an offline algo with a preset (one without is only its `runs`).
     fn trains(&self) -> bool {
-        self.algo.trained() && self.runs.is_none()
+        self.algo.trained() && self.preset.is_some()
+    }
+
+    /// A pretrained run stands for this (env, dataset, seed), so the seed is not trained.
+    fn pretrained(&self, env: &str, dataset: &str, seed: u64) -> bool {
+        self.runs.iter().flatten().any(|r| {
+            r.env == env && r.dataset == dataset && (self.preset.is_none() || r.seed == Some(seed))
+        })
     }
 
     /// The row name of an estimation: `LABEL-ESTIMATION` for D3D, the label for the others.
@@ -462,15 +476,15 @@ fn parse(path: &Path) -> Result<Sweep> {
                 None => None,
                 Some(v) => Some(pretrained_runs(a, v, algo)?),
             };
-            if runs.is_some() {
-                for key in ["preset", "steps"] {
-                    if a.has(key) {
-                        return Err(a.error(key, "not with `runs` (the runs are trained already)"));
-                    }
-                }
+            if runs.is_some() && !a.has("preset") && a.has("steps") {
+                return Err(a.error(
+                    "steps",
+                    "not with `runs` alone (the runs are trained already; add `preset` to \
+                     train the other seeds)",
+                ));
             }
             let preset: Option<Preset> = if runs.is_some() {
-                None
+                a.get("preset")?
             } else {
                 Some(a.need("preset")?)
             };
@@ -671,6 +685,11 @@ impl Cell {
         self.run.clone().unwrap_or_else(|| self.dir.join("run"))
     }
 
+    /// The cell trains before it is evaluated (not a frozen policy or a pretrained run).
+    fn trains(&self, sw: &Sweep) -> bool {
+        self.run.is_none() && sw.algos[self.algo].trains()
+    }
+
     fn results(&self) -> PathBuf {
         self.dir.join("results.json")
     }
@@ -714,7 +733,7 @@ fn cells(sw: &Sweep) -> Vec<Cell> {
         for (ti, t) in sw.tasks.iter().enumerate() {
             for (di, d) in t.datasets.iter().enumerate() {
                 for (ai, a) in sw.algos.iter().enumerate() {
-                    if a.trains() {
+                    if a.trains() && !a.pretrained(&t.env, &d.name, seed) {
                         let name = format!("{}/{}/{}/seed{seed}", t.env, d.name, a.label);
                         cells.push(Cell {
                             dir: sw.out.join(&name),
@@ -798,7 +817,7 @@ fn status(sw: &Sweep, cell: &Cell) -> Status {
         }
         stale_results = true;
     }
-    if algo.trains() && cell.run_dir().join("config.toml").is_file() {
+    if cell.trains(sw) && cell.run_dir().join("config.toml").is_file() {
         return Status::Partial {
             step: checkpoint_step(&cell.run_dir()),
             stale_results,
@@ -932,7 +951,7 @@ fn time_estimate(sw: &Sweep, cell: &Cell, st: &Status) -> f64 {
     if matches!(st, Status::Done) {
         return secs;
     }
-    if a.trains() {
+    if cell.trains(sw) {
         let done = match st {
             Status::Partial { step, .. } => step.unwrap_or(0),
             _ => 0,
@@ -1498,8 +1517,7 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
                 });
             }
             pending.pop_front();
-            let algo = &sw.algos[cell.algo];
-            let (phase, args, resume) = if algo.trains() {
+            let (phase, args, resume) = if cell.trains(sw) {
                 let resume = cell.run_dir().join("config.toml").is_file();
                 (Phase::Train, train_args(sw, cell, resume), resume)
             } else {
@@ -1834,10 +1852,16 @@ fn pretrained_runs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<Pretrain
                 ),
             ));
         }
+        let seed = std::fs::read_to_string(dir.join("config.toml"))
+            .ok()
+            .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
+            .and_then(|t| t.get("seed").and_then(toml::Value::as_integer))
+            .and_then(|s| u64::try_from(s).ok());
         runs.push(PretrainedRun {
             env: env.to_string(),
             dataset: dataset.to_string(),
             dir,
+            seed,
         });
     }
     Ok(runs)

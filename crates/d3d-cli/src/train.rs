@@ -1,7 +1,8 @@
-//! `d3d train --algo d3d|dt|defog`: offline training on a D4RL-layout dataset into a run
+//! `d3d train --algo d3d|dt|defog|bc`: offline training on a D4RL-layout dataset into a run
 //! folder (config.toml, metrics.jsonl, model.safetensors, optimizer state), with a progress bar
 //! and `--resume` after a stop. D3D: paper §III-B, eq. (8) (d3d-nn `d3d_train`); DT and DeFog
-//! (the paper's transformer baselines): d3d-nn `dt_train`. `d3d eval --run DIR` evaluates any
+//! (the paper's transformer baselines): d3d-nn `dt_train`; BC (a TD3-shaped actor file, the
+//! policy behind D4RL's Adroit `cloned` data): d3d-nn `bc`. `d3d eval --run DIR` evaluates any
 //! of these folders under frame drops.
 
 use std::path::{Path, PathBuf};
@@ -11,10 +12,12 @@ use clap::{Args, ValueEnum};
 use d3d_core::dataset::Dataset;
 use d3d_core::EnvSpec;
 use d3d_mujoco::EnvOptions;
+use d3d_nn::bc::{train_bc, BcConfig};
 use d3d_nn::d3d::{read_config, D3dConfig, Preset, CONFIG_FILE};
 use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::dt::DtConfig;
 use d3d_nn::dt_train::train_dt;
+use d3d_nn::policy::PolicyMeta;
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Offline algorithms `d3d train` knows.
@@ -28,6 +31,9 @@ pub enum Algo {
     /// DeFog (Hu et al. 2023): DT with a drop-span embedding, trained on randomly dropped
     /// frames, then fine-tuned with all but the span embedding and the head frozen.
     Defog,
+    /// Behaviour cloning (CORL's BC): an MLP actor fitted to the dataset's actions; its
+    /// `policy.safetensors` is a policy file for `d3d eval --policy` / `d3d collect --policy`.
+    Bc,
 }
 
 impl Algo {
@@ -37,6 +43,7 @@ impl Algo {
             Algo::D3d => "D3D",
             Algo::Dt => "DT",
             Algo::Defog => "DeFog",
+            Algo::Bc => "BC",
         }
     }
 }
@@ -52,8 +59,8 @@ pub struct TrainArgs {
     /// Offline dataset: a D4RL HDF5 file or a Minari dataset folder.
     #[arg(long)]
     dataset: PathBuf,
-    /// Model size: `paper` (D3D: Table II; DT: CORL's; DeFog: its reference), `cpu` (sized for
-    /// a CPU), `tiny` (tests). Default cpu; on --resume the run's own.
+    /// Model size: `paper` (D3D: Table II; DT and BC: CORL's; DeFog: its reference), `cpu`
+    /// (sized for a CPU), `tiny` (tests). Default cpu; on --resume the run's own.
     #[arg(long, value_enum, conflicts_with = "config")]
     preset: Option<Preset>,
     /// A full config of the algorithm (TOML, the layout of a run's config.toml: start from one
@@ -115,6 +122,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     match a.algo {
         Algo::D3d => d3d(a, &spec, &ds, device),
         Algo::Dt | Algo::Defog => dt(a, &spec, &ds, device),
+        Algo::Bc => bc(a, &spec, &ds, device),
     }
 }
 
@@ -178,6 +186,17 @@ impl RunConfig for DtConfig {
             self.drop_span_embedding,
             algo.name()
         );
+        Ok(self.validate()?)
+    }
+}
+
+impl RunConfig for BcConfig {
+    const WHAT: &'static str = "BC";
+    run_config_fields!();
+    fn read_run(dir: &Path) -> Result<Self> {
+        Ok(d3d_nn::bc::read_config(dir)?)
+    }
+    fn check(&self, _: Algo) -> Result<()> {
         Ok(self.validate()?)
     }
 }
@@ -313,6 +332,42 @@ fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resul
         cfg.train_steps,
         cfg.finetune_steps,
         a.out.display()
+    );
+    Ok(())
+}
+
+fn bc(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
+    let cfg: BcConfig = resolve_config(a, spec, |p| BcConfig::preset(p, &spec.id))?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let meta = PolicyMeta {
+        env: spec.id.clone(),
+        use_contact_forces: None,
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        hidden: cfg.hidden.clone(),
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        step: 0,
+        seed: cfg.seed,
+        eval_return: None,
+        command: format!("{command} (dataset {})", a.dataset.display()),
+    };
+    let bar = train_bar("BC", cfg.train_steps)?;
+    let model = train_bc(&cfg, meta, ds, &a.out, a.resume, device, &mut |p| {
+        bar.set_position(p.step as u64);
+        if p.step.is_multiple_of(200) || p.step == p.total {
+            bar.set_message(format!("{} action loss {:.4}", spec.id, p.loss));
+        }
+    })
+    .with_context(|| format!("--out {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "{} BC ({:?} preset, seed {}): {} steps; policy {}",
+        spec.id,
+        cfg.preset,
+        cfg.seed,
+        model.step(),
+        a.out.join(d3d_nn::bc::POLICY_FILE).display()
     );
     Ok(())
 }

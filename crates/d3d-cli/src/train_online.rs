@@ -166,11 +166,13 @@ fn td3(a: &Td3Args) -> Result<()> {
     );
     for r in &records {
         println!(
-            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}",
+            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}{}",
             r.step,
             r.eval_return_mean,
             r.eval_return_ci95,
-            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}"))
+            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}")),
+            r.eval_success_rate
+                .map_or(String::new(), |s| format!("  success {:.0}%", 100.0 * s))
         );
     }
     if let Some(file) = &a.save_replay {

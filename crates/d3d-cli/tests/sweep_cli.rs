@@ -3,7 +3,8 @@
 //! 2 drop rates runs to results.md / results.json / figures and skips everything when rerun; a
 //! sweep killed during training leaves no trainer behind, lists its cells as done / partial /
 //! to do, and its rerun skips the finished cells and resumes the killed one from its
-//! checkpoint; an algo with `runs` evaluates the given trained run instead of training; bad
+//! checkpoint; an algo with `runs` evaluates the given trained run instead of training (with a
+//! `preset` too, it trains only the seeds the run was not trained with); bad
 //! sweep files exit 2 with one line naming the file and the key. (DT's CLI path is tested in
 //! dt_cli.rs; here it is the pretrained run.)
 
@@ -237,6 +238,43 @@ fn pretrained_runs_are_evaluated_not_trained() {
     let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
     assert!(md.contains("| DT | "), "{md}");
     assert!(md.contains(" 1/1 (1 seed: CI over episodes) |"), "{md}");
+
+    // with a preset too, the run stands for its own seed (0) and the sweep trains seed 1 only
+    let mixed = dir.path().join("mixed.toml");
+    std::fs::write(
+        &mixed,
+        std::fs::read_to_string(&config)
+            .expect("read")
+            .replace("out\"", "out-mixed\"")
+            .replace(
+                "algo = \"dt\"\n",
+                "algo = \"dt\"\npreset = \"tiny\"\nsteps = 20\n",
+            ),
+    )
+    .expect("write");
+    ok(&d3d(&["sweep", "--config", s(&mixed)]));
+    let out = dir.path().join("out-mixed");
+    let ev = events(&out, 0);
+    let mut started: Vec<(String, String)> = ev
+        .iter()
+        .filter(|e| e["event"] == "start")
+        .map(|e| (e["cell"].to_string(), e["phase"].to_string()))
+        .collect();
+    started.sort();
+    let pre = "\"Hopper-v4/random/DT/pretrained\"".to_string();
+    let seed1 = "\"Hopper-v4/random/DT/seed1\"".to_string();
+    let (eval, train) = ("\"eval\"".to_string(), "\"train\"".to_string());
+    assert_eq!(
+        started,
+        [(pre, eval.clone()), (seed1.clone(), eval), (seed1, train)]
+    );
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains(" 2/2 |"), "{md}");
+    assert_eq!(
+        std::fs::read(run.join("model.safetensors")).expect("weights"),
+        before
+    );
+
     for (algo, key, needle) in [
         ("defog", "Hopper-v4/random", "a DT run, not defog"),
         ("dt", "Hopper-v4/expert", "not a dataset of Hopper-v4"),

@@ -54,6 +54,8 @@ fn train_resume_and_eval() {
         [Some(400), Some(800)]
     );
     assert!(ck[1]["eval_return_mean"].is_f64());
+    // Hopper defines no success
+    assert!(ck[1].get("eval_success_rate").is_none());
     assert!(run.join("policy_0000800.safetensors").is_file());
     assert!(run.join("policy_0000800.json").is_file());
 
@@ -122,6 +124,42 @@ fn train_resume_and_eval() {
     let missing = d3d(&["eval", "--policy", "nope.safetensors"]);
     assert_eq!(missing.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nope"));
+}
+
+#[test]
+fn adroit_runs_log_their_success_rate() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run = dir.path().join("run");
+    ok(&d3d(&[
+        "train-online",
+        "td3",
+        "--env",
+        "AdroitHandPen-v1",
+        "--steps",
+        "300",
+        "--start-steps",
+        "200",
+        "--eval-interval",
+        "150",
+        "--eval-episodes",
+        "3",
+        "--checkpoint-interval",
+        "300",
+        "--out",
+        run.to_str().expect("path"),
+    ]));
+    let rates: Vec<f64> = lines(&run.join("metrics.jsonl"))
+        .iter()
+        .map(|m| m["eval/success_rate"].as_f64().expect("eval/success_rate"))
+        .collect();
+    assert_eq!(rates.len(), 2);
+    // three episodes: 0, 1/3, 2/3 or 1
+    for r in &rates {
+        assert!((r * 3.0 - (r * 3.0).round()).abs() < 1e-9 && (0.0..=1.0).contains(r));
+    }
+    let ck = lines(&run.join("checkpoints.jsonl"));
+    assert_eq!(ck.len(), 1);
+    assert_eq!(ck[0]["eval_success_rate"].as_f64(), Some(rates[1]));
 }
 
 #[test]

@@ -16,8 +16,10 @@
 //! - [`d3d_train`] — offline D3D training into a resumable run folder.
 //! - [`dt`] — Decision Transformer and DeFog (drop-span embedding, frame masking): one module.
 //! - [`dt_train`] — offline DT / DeFog training (DeFog: masked training, then fine-tuning).
+//! - [`bc`] — behaviour cloning into a TD3-shaped actor (D4RL's Adroit `cloned` recipe).
 
 pub mod adam;
+pub mod bc;
 pub mod checkpoint;
 pub mod d3d;
 pub mod d3d_train;

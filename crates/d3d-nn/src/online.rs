@@ -3,8 +3,8 @@
 //! after `start_steps`; `not_done` is 0 only on `terminated` (a time limit bootstraps).
 //!
 //! A run folder holds `config.toml`, `metrics.jsonl` (namespaced keys: `eval/return_mean`,
-//! `train/critic_loss`, ...), `checkpoints.jsonl` (one line per saved policy with its evaluated
-//! return), `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
+//! `eval/success_rate` on Adroit, `train/critic_loss`, ...), `checkpoints.jsonl` (one line per
+//! saved policy with its evaluated return and, on Adroit, success rate), `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
 //! networks, the replay buffer and the RNG) so a killed run resumes from its last checkpoint.
 //! What does not carry over on resume: Adam's moment estimates (tch does not expose them) and
 //! the episode in progress (the env restarts with a fresh reset). A run whose
@@ -68,6 +68,10 @@ pub struct CheckpointRecord {
     pub eval_return_mean: f64,
     pub eval_return_ci95: f64,
     pub eval_normalized: Option<f64>,
+    /// Adroit: the fraction of evaluation episodes that ended in success (`None` where the
+    /// task defines no success).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_success_rate: Option<f64>,
 }
 
 /// Transitions collected with the current policy before updates resume, when a run resumes
@@ -163,8 +167,16 @@ fn eval_seeds(n: usize) -> Vec<u64> {
     (0..n as u64).map(|i| 1_000_000 + i).collect()
 }
 
-/// Deterministic evaluation without drops: per-episode returns.
-pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Vec<f64>, TrainError> {
+/// What a deterministic evaluation without drops measured.
+pub struct Evaluation {
+    /// Per-episode returns.
+    pub returns: Vec<f64>,
+    /// Adroit: the fraction of episodes that ended in success, where the task defines it.
+    pub success_rate: Option<f64>,
+}
+
+/// Deterministic evaluation without drops, one episode per env.
+pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Evaluation, TrainError> {
     let cfg = DropConfig {
         model: DropModel::bernoulli(0.0),
         seed: 0,
@@ -176,7 +188,13 @@ pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Vec<f64>, TrainError>
         .map_err(|e| TrainError::Env(EnvError::Invalid(e.to_string())))?;
     let seeds = eval_seeds(wrapped.len());
     let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| {})?;
-    Ok(res.iter().map(|r| r.drops.true_return).collect())
+    let successes: Option<Vec<bool>> = res.iter().map(|r| r.success).collect();
+    Ok(Evaluation {
+        returns: res.iter().map(|r| r.drops.true_return).collect(),
+        success_rate: successes
+            .filter(|s| !s.is_empty())
+            .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
+    })
 }
 
 /// Trains TD3 online into `dir` (resuming from `dir/state` when `resume`). `make_env` builds
@@ -335,8 +353,8 @@ pub fn train_td3<E: Env>(
             let envs = (0..cfg.eval_episodes.max(1))
                 .map(|_| make_env())
                 .collect::<Result<Vec<_>, _>>()?;
-            let returns = evaluate(&td3, envs)?;
-            let r = mean_ci(&returns);
+            let ev = evaluate(&td3, envs)?;
+            let r = mean_ci(&ev.returns);
             let norm = scores::normalized_score(&spec.id, r.mean);
             last_eval = Some(r.mean);
             let train_mean = if recent_returns.is_empty() {
@@ -346,9 +364,7 @@ pub fn train_td3<E: Env>(
             };
             recent_returns.clear();
             let elapsed = t0.elapsed().as_secs_f64();
-            append_jsonl(
-                &metrics,
-                &serde_json::json!({
+            let mut line = serde_json::json!({
                     "step": step,
                     "episodes": episodes,
                     "eval/return_mean": r.mean,
@@ -359,8 +375,11 @@ pub fn train_td3<E: Env>(
                     "train/actor_loss": losses.actor,
                     "time/elapsed_s": elapsed,
                     "time/steps_per_sec": (step - start_step) as f64 / elapsed.max(1e-9),
-                }),
-            )?;
+            });
+            if let (Some(rate), Some(m)) = (ev.success_rate, line.as_object_mut()) {
+                m.insert("eval/success_rate".into(), rate.into());
+            }
+            append_jsonl(&metrics, &line)?;
             if step.is_multiple_of(cfg.checkpoint_interval.max(1)) || step == cfg.steps {
                 let file = format!("policy_{step:07}.safetensors");
                 let weights = dir.join(&file);
@@ -389,6 +408,7 @@ pub fn train_td3<E: Env>(
                     eval_return_mean: r.mean,
                     eval_return_ci95: r.ci95,
                     eval_normalized: norm,
+                    eval_success_rate: ev.success_rate,
                 };
                 append_jsonl(
                     &ckpts,

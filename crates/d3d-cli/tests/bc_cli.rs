@@ -1,0 +1,121 @@
+//! BC through the CLI: `d3d train --algo bc` writes a run whose `policy.safetensors` is a policy
+//! file for `d3d eval --policy` and `d3d collect --policy/--mix` (how an Adroit `cloned` set is
+//! made: BC rollouts mixed 50/50 with expert ones); a run stopped and resumed repeats the
+//! uninterrupted one bit for bit; `d3d eval --run` evaluates it as BC; D3D-only flags and
+//! another algorithm's --resume into it are one-line errors.
+
+mod common;
+use common::*;
+
+fn train(data: &str, out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
+    d3d(&[
+        &[
+            "train",
+            "--algo",
+            "bc",
+            "--env",
+            "Hopper-v4",
+            "--dataset",
+            data,
+            "--preset",
+            "tiny",
+            "--steps",
+            steps,
+            "--out",
+            out,
+        ][..],
+        extra,
+    ]
+    .concat())
+}
+
+#[test]
+fn bc_run_is_a_policy_and_resumes_exactly() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = random_hopper(dir.path(), 1500);
+    let (whole, parts) = (dir.path().join("whole"), dir.path().join("parts"));
+    ok(&train(s(&data), s(&whole), "200", &[]));
+    ok(&train(s(&data), s(&parts), "100", &[]));
+    ok(&train(s(&data), s(&parts), "200", &["--resume"]));
+    let weights = |d: &std::path::Path| std::fs::read(d.join("policy.safetensors")).expect("w");
+    assert_eq!(weights(&whole), weights(&parts), "resumed weights differ");
+    let metrics = |d: &std::path::Path| {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .expect("metrics")
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).expect("json");
+                (v["step"].as_u64(), v["loss/action"].as_f64())
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(metrics(&whole), metrics(&parts));
+    assert_eq!(metrics(&whole).len(), 10);
+
+    // eval --run: a BC result file
+    let json = dir.path().join("eval.json");
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&whole),
+        "--drop-rates",
+        "0,0.5",
+        "--episodes",
+        "2",
+        "--json",
+        s(&json),
+    ]));
+    let v = read_json(&json);
+    assert_eq!(v["algo"], "bc");
+    assert_eq!(v["run"], s(&whole));
+    assert_eq!(v["results"][1]["estimation"], "hold");
+    let policy = whole.join("policy.safetensors");
+    let meta = read_json(&whole.join("policy.json"));
+    assert_eq!(meta["env"], "Hopper-v4");
+    assert_eq!(meta["step"], 200);
+
+    // collect: the BC policy alone, and mixed with the shipped expert (a `cloned`-style set)
+    let cloned = dir.path().join("cloned.hdf5");
+    ok(&d3d(&[
+        "collect",
+        "--env",
+        "Hopper-v4",
+        "--mix",
+        &format!("{},expert", s(&policy)),
+        "--transitions",
+        "300",
+        "--out",
+        s(&cloned),
+    ]));
+    let info = d3d(&[
+        "dataset",
+        "info",
+        s(&cloned),
+        "--env",
+        "Hopper-v4",
+        "--json",
+    ]);
+    let info: serde_json::Value = serde_json::from_str(&ok(&info)).expect("info json");
+    assert_eq!(info["transitions"], 600, "{info}");
+
+    fails(
+        &d3d(&["eval", "--run", s(&whole), "--sampler", "ddpm"]),
+        "BC run",
+    );
+    fails(
+        &d3d(&[
+            "train",
+            "--algo",
+            "dt",
+            "--env",
+            "Hopper-v4",
+            "--dataset",
+            s(&data),
+            "--out",
+            s(&whole),
+            "--resume",
+        ]),
+        "holds a BC run",
+    );
+    fails(&train(s(&data), s(&whole), "200", &[]), "--resume");
+}
