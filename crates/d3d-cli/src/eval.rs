@@ -483,6 +483,15 @@ pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
     }
 }
 
+/// Refuses D3D's sampling flags for another algorithm (`why` says which).
+fn no_d3d_flags(args: &EvalArgs, why: String) -> Result<()> {
+    anyhow::ensure!(
+        args.target_return.is_none() && args.sampler.is_none() && args.warm_start.is_none(),
+        "--target-return/--sampler/--warm-start: D3D's; {why}"
+    );
+    Ok(())
+}
+
 /// `d3d eval --run DIR` of a DT / DeFog run: the batched agent sees the last received
 /// observation at a dropped frame (DeFog also the drop span); its return-to-go falls only by
 /// the rewards delivered.
@@ -493,13 +502,14 @@ fn run_dt(
     algo: Algo,
     device: tch::Device,
 ) -> Result<()> {
-    anyhow::ensure!(
-        args.target_return.is_none() && args.sampler.is_none() && args.warm_start.is_none(),
-        "--target-return/--sampler/--warm-start: D3D's; the {} run in {} conditions on its \
-         config's target_return",
-        algo.name(),
-        dir.display()
-    );
+    no_d3d_flags(
+        args,
+        format!(
+            "the {} run in {} conditions on its config's target_return",
+            algo.name(),
+            dir.display()
+        ),
+    )?;
     let model =
         DtModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
     let (env_id, opts, spec) = run_env(
@@ -545,13 +555,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         return match run_kind(dir).with_context(|| format!("--run {}", dir.display()))? {
             Algo::D3d => run_d3d(args, dir, models, device),
             Algo::Bc => {
-                anyhow::ensure!(
-                    args.target_return.is_none()
-                        && args.sampler.is_none()
-                        && args.warm_start.is_none(),
-                    "--target-return/--sampler/--warm-start: D3D's; {} is a BC run",
-                    dir.display()
-                );
+                no_d3d_flags(args, format!("{} is a BC run", dir.display()))?;
                 let policy = dir.join(d3d_nn::bc::POLICY_FILE);
                 run_policy(args, models, device, Some(policy), Some(dir))
             }
@@ -617,20 +621,16 @@ fn run_policy(
         (None, false) => "random",
     };
     let results = run_rates(args, &env_id, &opts, &spec, &models, agent.as_mut(), name)?;
+    let policy_name = policy_path
+        .as_ref()
+        .map_or("random".to_string(), |p| p.display().to_string());
     println!(
-        "{} — {name} policy {}, {} episodes per rate, drop model {:?}",
-        spec.id,
-        policy_path
-            .as_ref()
-            .map_or("random".to_string(), |p| p.display().to_string()),
-        args.episodes,
-        args.drops.drop_model
+        "{} — {name} policy {policy_name}, {} episodes per rate, drop model {:?}",
+        spec.id, args.episodes, args.drops.drop_model
     );
     print_results(&results);
     if let Some(path) = &args.json {
-        let mut extra = serde_json::json!({
-            "policy": policy_path.as_ref().map_or("random".to_string(), |p| p.display().to_string()),
-        });
+        let mut extra = serde_json::json!({ "policy": policy_name });
         if let (Some(dir), Some(m)) = (bc_run, extra.as_object_mut()) {
             m.insert("run".into(), dir.display().to_string().into());
         }
