@@ -338,7 +338,6 @@ fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resul
 
 fn bc(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
     let cfg: BcConfig = resolve_config(a, spec, |p| BcConfig::preset(p, &spec.id))?;
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
     let meta = PolicyMeta {
         env: spec.id.clone(),
         use_contact_forces: None,
@@ -350,7 +349,7 @@ fn bc(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resul
         step: 0,
         seed: cfg.seed,
         eval_return: None,
-        command: format!("{command} (dataset {})", a.dataset.display()),
+        command: std::env::args().collect::<Vec<_>>().join(" "),
     };
     let bar = train_bar("BC", cfg.train_steps)?;
     let model = train_bc(&cfg, meta, ds, &a.out, a.resume, device, &mut |p| {
