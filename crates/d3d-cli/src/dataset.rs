@@ -34,17 +34,10 @@ pub fn run(cmd: &DatasetCommand) -> Result<()> {
 
 /// Checks the dataset's dims against the env's (Ant: either observation layout).
 fn check_dims(env: &str, path: &str, obs_dim: usize, act_dim: usize) -> Result<()> {
-    let mut layouts = vec![d3d_mujoco::dims(env, &EnvOptions::default()).context("--env")?];
-    if env.starts_with("Ant-") {
-        for cf in [true, false] {
-            let opts = EnvOptions {
-                use_contact_forces: Some(cf),
-            };
-            layouts.push(d3d_mujoco::dims(env, &opts).context("--env")?);
-        }
-    }
-    if !layouts.contains(&(obs_dim, act_dim)) {
-        let (o, a) = layouts[0];
+    let default = EnvOptions::default();
+    let opts = d3d_mujoco::options_for_dims(env, &default, obs_dim, act_dim).context("--env")?;
+    if d3d_mujoco::dims(env, &opts).context("--env")? != (obs_dim, act_dim) {
+        let (o, a) = d3d_mujoco::dims(env, &default).context("--env")?;
         bail!(
             "dataset {path}: obs/act dims {obs_dim}/{act_dim} do not match --env {env} ({o}/{a})"
         );

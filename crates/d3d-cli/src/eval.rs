@@ -353,9 +353,11 @@ fn run_env(
         "--run {}: the run is for {run_env}, not --env {env_id}",
         dir.display()
     );
-    let opts = EnvOptions {
+    let flag = EnvOptions {
         use_contact_forces: args.use_contact_forces,
     };
+    // a model of an Ant trained on contact-force observations runs in that layout
+    let opts = d3d_mujoco::options_for_dims(&env_id, &flag, obs_dim, act_dim).context("--env")?;
     let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
         .context("--env")?
         .spec()

@@ -53,7 +53,8 @@ pub struct TrainArgs {
     /// Algorithm to train.
     #[arg(long, value_enum)]
     algo: Algo,
-    /// Gymnasium ID of the task (the dataset's obs/act dims must match it).
+    /// Gymnasium ID of the task (the dataset's obs/act dims must match it; Ant-v4 takes either
+    /// observation layout, 27 dims or 111 with contact forces, from the dataset).
     #[arg(long)]
     env: String,
     /// Offline dataset: a D4RL HDF5 file or a Minari dataset folder.
@@ -95,10 +96,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     if let Some(s) = a.steps {
         anyhow::ensure!(s > 0, "--steps: must be at least 1");
     }
-    let env = d3d_mujoco::make(&a.env, &EnvOptions::default()).context("--env")?;
-    let spec = env.spec().clone();
     let (ds, _) = d3d_data::read_any(&a.dataset)
         .with_context(|| format!("--dataset {}", a.dataset.display()))?;
+    // Ant: the observation layout of the dataset (D4RL's ant: contact forces, 111 dims)
+    let opts = d3d_mujoco::options_for_dims(&a.env, &EnvOptions::default(), ds.obs_dim, ds.act_dim)
+        .context("--env")?;
+    let env = d3d_mujoco::make(&a.env, &opts).context("--env")?;
+    let spec = env.spec().clone();
     anyhow::ensure!(
         ds.obs_dim == spec.obs_dim && ds.act_dim == spec.act_dim,
         "--dataset {}: {}/{} obs/act dims, but {} has {}/{}",
@@ -122,7 +126,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     match a.algo {
         Algo::D3d => d3d(a, &spec, &ds, device),
         Algo::Dt | Algo::Defog => dt(a, &spec, &ds, device),
-        Algo::Bc => bc(a, &spec, &ds, device),
+        Algo::Bc => bc(a, &spec, &ds, opts.use_contact_forces, device),
     }
 }
 
@@ -336,11 +340,17 @@ fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resul
     Ok(())
 }
 
-fn bc(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
+fn bc(
+    a: &TrainArgs,
+    spec: &EnvSpec,
+    ds: &Dataset,
+    use_contact_forces: Option<bool>,
+    device: tch::Device,
+) -> Result<()> {
     let cfg: BcConfig = resolve_config(a, spec, |p| BcConfig::preset(p, &spec.id))?;
     let meta = PolicyMeta {
         env: spec.id.clone(),
-        use_contact_forces: None,
+        use_contact_forces,
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
         hidden: cfg.hidden.clone(),

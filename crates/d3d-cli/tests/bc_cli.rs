@@ -2,7 +2,8 @@
 //! file for `d3d eval --policy` and `d3d collect --policy/--mix` (how an Adroit `cloned` set is
 //! made: BC rollouts mixed 50/50 with expert ones); a run stopped and resumed repeats the
 //! uninterrupted one bit for bit; `d3d eval --run` evaluates it as BC; D3D-only flags and
-//! another algorithm's --resume into it are one-line errors.
+//! another algorithm's --resume into it are one-line errors; Ant-v4 contact-force datasets
+//! (111 dims, as D4RL's) train and evaluate without a flag.
 
 mod common;
 use common::*;
@@ -118,4 +119,70 @@ fn bc_run_is_a_policy_and_resumes_exactly() {
         "holds a BC run",
     );
     fails(&train(s(&data), s(&whole), "200", &[]), "--resume");
+}
+
+/// D4RL's ant data are Ant-v4 with contact forces (111 dims): `d3d train` takes the layout
+/// from the dataset and `d3d eval --run` from the model, with no flag.
+#[test]
+fn ant_contact_force_datasets_train_and_evaluate() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dir.path().join("ant.hdf5");
+    ok(&d3d(&[
+        "collect",
+        "--env",
+        "Ant-v4",
+        "--use-contact-forces",
+        "true",
+        "--policy",
+        "random",
+        "--transitions",
+        "400",
+        "--out",
+        s(&data),
+    ]));
+    for algo in ["bc", "dt"] {
+        let run = dir.path().join(algo);
+        ok(&d3d(&[
+            "train",
+            "--algo",
+            algo,
+            "--env",
+            "Ant-v4",
+            "--dataset",
+            s(&data),
+            "--preset",
+            "tiny",
+            "--steps",
+            "20",
+            "--out",
+            s(&run),
+        ]));
+        let json = dir.path().join(format!("{algo}.json"));
+        ok(&d3d(&[
+            "eval",
+            "--run",
+            s(&run),
+            "--drop-rates",
+            "0.5",
+            "--episodes",
+            "1",
+            "--json",
+            s(&json),
+        ]));
+        assert_eq!(read_json(&json)["env"], "Ant-v4");
+    }
+    let meta = read_json(&dir.path().join("bc").join("policy.json"));
+    assert_eq!(meta["obs_dim"], 111);
+    assert_eq!(meta["use_contact_forces"], true);
+    // the 27-dim layout asked for explicitly does not fit the model
+    fails(
+        &d3d(&[
+            "eval",
+            "--run",
+            s(&dir.path().join("dt")),
+            "--use-contact-forces",
+            "false",
+        ]),
+        "obs/act dims",
+    );
 }

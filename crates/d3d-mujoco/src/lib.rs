@@ -77,3 +77,29 @@ pub fn dims(id: &str, opts: &EnvOptions) -> Result<(usize, usize), EnvError> {
     let spec = task.spec();
     Ok((spec.obs_dim, spec.act_dim))
 }
+
+/// The options of task `id` under which it has `obs_dim`/`act_dim` dims: `opts` where they
+/// fit or where `opts.use_contact_forces` is set, else the other observation layout of an Ant
+/// (D4RL's ant data are Ant-v4 with contact forces, 111 dims) when that one fits; `opts`
+/// otherwise, for the caller's dims check to report.
+pub fn options_for_dims(
+    id: &str,
+    opts: &EnvOptions,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<EnvOptions, EnvError> {
+    if opts.use_contact_forces.is_some() || dims(id, opts)? == (obs_dim, act_dim) {
+        return Ok(opts.clone());
+    }
+    if id.starts_with("Ant-") {
+        for cf in [true, false] {
+            let o = EnvOptions {
+                use_contact_forces: Some(cf),
+            };
+            if dims(id, &o)? == (obs_dim, act_dim) {
+                return Ok(o);
+            }
+        }
+    }
+    Ok(opts.clone())
+}
