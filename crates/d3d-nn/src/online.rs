@@ -4,7 +4,8 @@
 //!
 //! A run folder holds `config.toml`, `metrics.jsonl` (namespaced keys: `eval/return_mean`,
 //! `eval/success_rate` on Adroit, `train/critic_loss`, ...), `checkpoints.jsonl` (one line per
-//! saved policy with its evaluated return and, on Adroit, success rate), `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
+//! saved policy with its evaluated return and, on Adroit, success rate),
+//! `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
 //! networks, the replay buffer and the RNG) so a killed run resumes from its last checkpoint.
 //! What does not carry over on resume: Adam's moment estimates (tch does not expose them) and
 //! the episode in progress (the env restarts with a fresh reset). A run whose
@@ -21,6 +22,7 @@ use std::time::Instant;
 
 use d3d_core::{
     mean_ci, run_episodes, scores, Agent, Dataset, DropConfig, DropModel, Env, EnvError, FrameDrop,
+    SettingResult,
 };
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -167,16 +169,13 @@ fn eval_seeds(n: usize) -> Vec<u64> {
     (0..n as u64).map(|i| 1_000_000 + i).collect()
 }
 
-/// What a deterministic evaluation without drops measured.
-pub struct Evaluation {
-    /// Per-episode returns.
-    pub returns: Vec<f64>,
-    /// Adroit: the fraction of episodes that ended in success, where the task defines it.
-    pub success_rate: Option<f64>,
-}
-
-/// Deterministic evaluation without drops, one episode per env.
-pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Evaluation, TrainError> {
+/// Deterministic evaluation without drops, one episode per env: returns, and the success rate
+/// where the task defines success (Adroit).
+pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<SettingResult, TrainError> {
+    let id = envs
+        .first()
+        .map(|e| e.spec().id.clone())
+        .unwrap_or_default();
     let cfg = DropConfig {
         model: DropModel::bernoulli(0.0),
         seed: 0,
@@ -188,13 +187,7 @@ pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<Evaluation, TrainErro
         .map_err(|e| TrainError::Env(EnvError::Invalid(e.to_string())))?;
     let seeds = eval_seeds(wrapped.len());
     let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| {})?;
-    let successes: Option<Vec<bool>> = res.iter().map(|r| r.success).collect();
-    Ok(Evaluation {
-        returns: res.iter().map(|r| r.drops.true_return).collect(),
-        success_rate: successes
-            .filter(|s| !s.is_empty())
-            .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
-    })
+    Ok(SettingResult::new(&id, 0.0, "hold", res))
 }
 
 /// Trains TD3 online into `dir` (resuming from `dir/state` when `resume`). `make_env` builds
