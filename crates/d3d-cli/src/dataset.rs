@@ -35,8 +35,8 @@ pub fn run(cmd: &DatasetCommand) -> Result<()> {
 /// Checks the dataset's dims against the env's (Ant: either observation layout).
 fn check_dims(env: &str, path: &str, obs_dim: usize, act_dim: usize) -> Result<()> {
     let default = EnvOptions::default();
-    let opts = d3d_mujoco::options_for_dims(env, &default, obs_dim, act_dim).context("--env")?;
-    if d3d_mujoco::dims(env, &opts).context("--env")? != (obs_dim, act_dim) {
+    let fits = d3d_mujoco::options_for_dims(env, &default, obs_dim, act_dim).context("--env")?;
+    if fits.is_none() {
         let (o, a) = d3d_mujoco::dims(env, &default).context("--env")?;
         bail!(
             "dataset {path}: obs/act dims {obs_dim}/{act_dim} do not match --env {env} ({o}/{a})"

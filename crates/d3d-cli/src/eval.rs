@@ -357,7 +357,9 @@ fn run_env(
         use_contact_forces: args.use_contact_forces,
     };
     // a model of an Ant trained on contact-force observations runs in that layout
-    let opts = d3d_mujoco::options_for_dims(&env_id, &flag, obs_dim, act_dim).context("--env")?;
+    let opts = d3d_mujoco::options_for_dims(&env_id, &flag, obs_dim, act_dim)
+        .context("--env")?
+        .unwrap_or(flag);
     let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
         .context("--env")?
         .spec()
@@ -558,31 +560,26 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             Algo::D3d => run_d3d(args, dir, models, device),
             Algo::Bc => {
                 no_d3d_flags(args, format!("{} is a BC run", dir.display()))?;
-                let policy = dir.join(d3d_nn::bc::POLICY_FILE);
-                run_policy(args, models, device, Some(policy), Some(dir))
+                run_policy(args, models, device, Some(dir))
             }
             algo => run_dt(args, dir, models, algo, device),
         };
     }
-    let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
-    let policy_path = resolve_policy(&args.policy, &env_guess);
-    run_policy(args, models, device, policy_path, None)
+    run_policy(args, models, device, None)
 }
 
-/// A frozen actor (`policy_path`: a TD3 policy, or the policy of the BC run `bc_run`) or the
+/// A frozen actor (--policy: a TD3 policy file, or the policy of the BC run `bc_run`) or the
 /// random agent, holding the last received observation at a dropped frame.
 fn run_policy(
     args: &EvalArgs,
     models: Vec<DropModel>,
     device: tch::Device,
-    policy_path: Option<PathBuf>,
     bc_run: Option<&Path>,
 ) -> Result<()> {
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
-    let flag = if bc_run.is_some() {
-        "--run"
-    } else {
-        "--policy"
+    let (flag, policy_path) = match bc_run {
+        Some(dir) => ("--run", Some(dir.join(d3d_nn::bc::POLICY_FILE))),
+        None => ("--policy", resolve_policy(&args.policy, &env_guess)),
     };
     let policy = policy_path
         .as_deref()

@@ -235,7 +235,8 @@ struct PretrainedRun {
     env: String,
     dataset: String,
     dir: PathBuf,
-    /// The training seed in the run's config.toml.
+    /// The env and training seed in the run's config.toml.
+    run_env: Option<String>,
     seed: Option<u64>,
 }
 
@@ -608,10 +609,7 @@ fn parse(path: &Path) -> Result<Sweep> {
                     keys.error(&key, format!("{} is not a dataset of {}", r.dataset, r.env))
                 );
             }
-            let run_env = std::fs::read_to_string(r.dir.join("config.toml"))
-                .ok()
-                .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
-                .and_then(|t| t.get("env").and_then(|e| e.as_str().map(String::from)));
+            let run_env = &r.run_env;
             if run_env.as_deref() != Some(r.env.as_str()) {
                 return Err(keys.error(
                     &key,
@@ -1852,15 +1850,19 @@ fn pretrained_runs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<Pretrain
                 ),
             ));
         }
-        let seed = std::fs::read_to_string(dir.join("config.toml"))
+        let config = std::fs::read_to_string(dir.join("config.toml"))
             .ok()
-            .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
-            .and_then(|t| t.get("seed").and_then(toml::Value::as_integer))
+            .and_then(|t| toml::from_str::<toml::Table>(&t).ok());
+        let get = |key: &str| config.as_ref().and_then(|t| t.get(key));
+        let run_env = get("env").and_then(|e| e.as_str().map(String::from));
+        let seed = get("seed")
+            .and_then(toml::Value::as_integer)
             .and_then(|s| u64::try_from(s).ok());
         runs.push(PretrainedRun {
             env: env.to_string(),
             dataset: dataset.to_string(),
             dir,
+            run_env,
             seed,
         });
     }

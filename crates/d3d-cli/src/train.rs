@@ -100,7 +100,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .with_context(|| format!("--dataset {}", a.dataset.display()))?;
     // Ant: the observation layout of the dataset (D4RL's ant: contact forces, 111 dims)
     let opts = d3d_mujoco::options_for_dims(&a.env, &EnvOptions::default(), ds.obs_dim, ds.act_dim)
-        .context("--env")?;
+        .context("--env")?
+        .unwrap_or_default();
     let env = d3d_mujoco::make(&a.env, &opts).context("--env")?;
     let spec = env.spec().clone();
     anyhow::ensure!(

@@ -79,27 +79,28 @@ pub fn dims(id: &str, opts: &EnvOptions) -> Result<(usize, usize), EnvError> {
 }
 
 /// The options of task `id` under which it has `obs_dim`/`act_dim` dims: `opts` where they
-/// fit or where `opts.use_contact_forces` is set, else the other observation layout of an Ant
-/// (D4RL's ant data are Ant-v4 with contact forces, 111 dims) when that one fits; `opts`
-/// otherwise, for the caller's dims check to report.
+/// fit; where they do not and `opts.use_contact_forces` is unset, the other observation layout
+/// of an Ant that fits (D4RL's ant data are Ant-v4 with contact forces, 111 dims); `None` when
+/// nothing fits.
 pub fn options_for_dims(
     id: &str,
     opts: &EnvOptions,
     obs_dim: usize,
     act_dim: usize,
-) -> Result<EnvOptions, EnvError> {
-    if opts.use_contact_forces.is_some() || dims(id, opts)? == (obs_dim, act_dim) {
-        return Ok(opts.clone());
+) -> Result<Option<EnvOptions>, EnvError> {
+    let fits = |o: &EnvOptions| Ok::<_, EnvError>(dims(id, o)? == (obs_dim, act_dim));
+    if fits(opts)? {
+        return Ok(Some(opts.clone()));
     }
-    if id.starts_with("Ant-") {
+    if opts.use_contact_forces.is_none() && id.starts_with("Ant-") {
         for cf in [true, false] {
             let o = EnvOptions {
                 use_contact_forces: Some(cf),
             };
-            if dims(id, &o)? == (obs_dim, act_dim) {
-                return Ok(o);
+            if fits(&o)? {
+                return Ok(Some(o));
             }
         }
     }
-    Ok(opts.clone())
+    Ok(None)
 }

@@ -28,7 +28,7 @@ use crate::adam::Adam;
 use crate::checkpoint;
 use crate::d3d::Preset;
 use crate::online::{run_err, TrainError};
-use crate::policy::{meta_path, PolicyMeta};
+use crate::policy::{read_meta, write_meta, PolicyMeta};
 use crate::run::RunFolder;
 use crate::td3::Actor;
 use crate::NnError;
@@ -181,20 +181,13 @@ impl BcModel {
         let weights = dir.join(POLICY_FILE);
         checkpoint::save(&weights, &[("actor", &self.vs)])?;
         checkpoint::write_tensors(&dir.join(OPTIM_FILE), &self.opt.named())?;
-        let mp = meta_path(&weights);
-        let text = serde_json::to_string_pretty(&self.meta).map_err(|e| NnError::file(&mp, e))?;
-        d3d_core::fsx::write_atomic(&mp, text.as_bytes()).map_err(|e| NnError::file(&mp, e))
+        write_meta(&weights, &self.meta)
     }
 
     /// The saved policy and optimizer of `dir`.
     fn load(cfg: &BcConfig, dir: &Path, device: Device) -> Result<Self, NnError> {
         let weights = dir.join(POLICY_FILE);
-        let mp = meta_path(&weights);
-        let text = std::fs::read_to_string(&mp)
-            .map_err(|e| NnError::file(&mp, format!("cannot read ({e})")))?;
-        let meta: PolicyMeta = serde_json::from_str(&text)
-            .map_err(|e| NnError::file(&mp, format!("bad policy metadata ({e})")))?;
-        let mut m = Self::new(cfg, meta, device);
+        let mut m = Self::new(cfg, read_meta(&weights)?, device);
         checkpoint::load(&weights, &mut [("actor", &mut m.vs)])?;
         m.opt.load(&dir.join(OPTIM_FILE), m.meta.step)?;
         Ok(m)

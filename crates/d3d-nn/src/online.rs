@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use d3d_core::{
-    mean_ci, run_episodes, scores, Agent, Dataset, DropConfig, DropModel, Env, EnvError, FrameDrop,
+    run_episodes, scores, Agent, Dataset, DropConfig, DropModel, Env, EnvError, FrameDrop, MeanCi,
     SettingResult,
 };
 use rand::Rng;
@@ -29,7 +29,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use tch::Device;
 
-use crate::policy::{meta_path, PolicyMeta};
+use crate::policy::{write_meta, PolicyMeta};
 use crate::replay::ReplayBuffer;
 use crate::td3::{rng, Td3, Td3Config, Td3Losses};
 use crate::NnError;
@@ -347,7 +347,10 @@ pub fn train_td3<E: Env>(
                 .map(|_| make_env())
                 .collect::<Result<Vec<_>, _>>()?;
             let ev = evaluate(&td3, envs)?;
-            let r = mean_ci(&ev.returns);
+            let r = MeanCi {
+                mean: ev.return_mean,
+                ci95: ev.return_ci95,
+            };
             let norm = scores::normalized_score(&spec.id, r.mean);
             last_eval = Some(r.mean);
             let train_mean = if recent_returns.is_empty() {
@@ -390,11 +393,7 @@ pub fn train_td3<E: Env>(
                     eval_return: Some(r.mean),
                     command: command.to_string(),
                 };
-                let mp = meta_path(&weights);
-                write_atomic(
-                    &mp,
-                    &serde_json::to_string_pretty(&meta).map_err(|e| run_err(&mp, e))?,
-                )?;
+                write_meta(&weights, &meta)?;
                 let rec = CheckpointRecord {
                     step,
                     file,

@@ -41,6 +41,26 @@ pub fn meta_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
+/// Reads `NAME.json` of the policy weights `NAME.safetensors`, checked against its act_dim.
+pub fn read_meta(weights: &Path) -> Result<PolicyMeta, NnError> {
+    let mp = meta_path(weights);
+    let text = std::fs::read_to_string(&mp)
+        .map_err(|e| NnError::file(&mp, format!("cannot read policy metadata ({e})")))?;
+    let meta: PolicyMeta = serde_json::from_str(&text)
+        .map_err(|e| NnError::file(&mp, format!("bad policy metadata ({e})")))?;
+    if meta.action_low.len() != meta.act_dim || meta.action_high.len() != meta.act_dim {
+        return Err(NnError::file(&mp, "action bounds do not match act_dim"));
+    }
+    Ok(meta)
+}
+
+/// Writes `meta` as `NAME.json` beside the weights `NAME.safetensors`, atomically.
+pub fn write_meta(weights: &Path, meta: &PolicyMeta) -> Result<(), NnError> {
+    let mp = meta_path(weights);
+    let text = serde_json::to_string_pretty(meta).map_err(|e| NnError::file(&mp, e))?;
+    d3d_core::fsx::write_atomic(&mp, text.as_bytes()).map_err(|e| NnError::file(&mp, e))
+}
+
 /// obs [N][obs_dim] -> actions [N][act_dim] through `actor`, without gradients.
 pub fn actor_forward(
     actor: &Actor,
@@ -89,14 +109,7 @@ pub struct ActorPolicy {
 impl ActorPolicy {
     /// Loads `NAME.safetensors` and its `NAME.json`.
     pub fn load(weights: &Path, device: Device) -> Result<Self, NnError> {
-        let mp = meta_path(weights);
-        let text = std::fs::read_to_string(&mp)
-            .map_err(|e| NnError::file(&mp, format!("cannot read policy metadata ({e})")))?;
-        let meta: PolicyMeta = serde_json::from_str(&text)
-            .map_err(|e| NnError::file(&mp, format!("bad policy metadata ({e})")))?;
-        if meta.action_low.len() != meta.act_dim || meta.action_high.len() != meta.act_dim {
-            return Err(NnError::file(&mp, "action bounds do not match act_dim"));
-        }
+        let meta = read_meta(weights)?;
         let mut vs = nn::VarStore::new(device);
         let actor = Actor::new(
             vs.root() / "pi",
