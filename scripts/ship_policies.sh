@@ -8,21 +8,56 @@
 # Copies them to policies/ENV/{expert,medium}.{safetensors,json} and writes their `d3d eval`
 # results to docs/policies/ENV-LEVEL.json (the numbers docs/datasets.md reports).
 #
-#   scripts/ship_policies.sh ENV RUN_DIR
+#   scripts/ship_policies.sh ENV RUN_DIR [MORE_RUN_DIRS...]
+#
+# More run folders are other sittings of the same run (same env, seed and hyper-parameters;
+# TD3 on one libtorch thread is deterministic, so a rerun from scratch with a finer
+# --checkpoint-interval regenerates the early checkpoints a long run did not keep). They are
+# refused unless every step both folders evaluated has the same training-time return.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 env=$1
-run=$2
+shift
 D3D=./target/release/d3d
 mkdir -p "policies/$env" docs/policies
-python3 - "$run" "$env" "$D3D" <<'PY'
-import json, shutil, subprocess, sys, tempfile
-run, env, d3d = sys.argv[1:4]
-ck = [json.loads(l) for l in open(f"{run}/checkpoints.jsonl") if l.strip()]
+python3 - "$env" "$D3D" "$@" <<'PY'
+import json, shutil, subprocess, sys, tempfile, tomllib
+env, d3d, *runs = sys.argv[1:]
+
+def run_key(run):
+    cfg = tomllib.load(open(f"{run}/config.toml", "rb"))
+    cfg.pop("steps", None)
+    cfg.pop("checkpoint_interval", None)
+    return cfg
+
+def evals(run):
+    out = {}
+    for l in open(f"{run}/metrics.jsonl"):
+        r = json.loads(l)
+        if r.get("eval/return_mean") is not None:
+            out[r["step"]] = r["eval/return_mean"]
+    return out
+
+ck = {}
+for run in runs:
+    if run_key(run) != run_key(runs[0]):
+        sys.exit(f"{run}: config.toml differs from {runs[0]} (env, seed or hyper-parameters)")
+    if run != runs[0]:
+        a, b = evals(runs[0]), evals(run)
+        shared = sorted(set(a) & set(b))
+        if not shared or any(a[s] != b[s] for s in shared):
+            sys.exit(f"{run}: its evaluations do not match {runs[0]}'s at the steps both made: not the same run")
+        print(f"{run}: same run as {runs[0]} ({len(shared)} shared evaluations identical)", file=sys.stderr)
+    for l in open(f"{run}/checkpoints.jsonl"):
+        if l.strip():
+            c = json.loads(l)
+            c["dir"] = run
+            ck.setdefault(c["step"], c)
+ck = sorted(ck.values(), key=lambda c: c["step"])
 
 def evaluate(c):
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
-        subprocess.run([d3d, "eval", "--env", env, "--policy", f"{run}/{c['file']}", "--drop-rates", "0",
+        subprocess.run([d3d, "eval", "--env", env, "--policy", f"{c['dir']}/{c['file']}", "--drop-rates", "0",
                         "--episodes", "10", "--seed", "0", "--json", f.name], check=True, capture_output=True)
         return json.load(open(f.name))["results"][0]["return_mean"]
 
@@ -49,11 +84,11 @@ for best in sorted(ck, key=lambda c: -c["eval_return_mean"]):
         break
     print(f"step {best['step']} ({expert_ret:.0f}) has no checkpoint within 30-50% of it", file=sys.stderr)
 if choice is None:
-    sys.exit(f"no expert/medium pair in {run}")
+    sys.exit(f"no expert/medium pair in {' '.join(runs)}")
 best, expert_ret, medium, medium_ret = choice
-cmd = json.load(open(f"{run}/{best['file'].replace('.safetensors', '.json')}"))["command"]
+cmd = json.load(open(f"{best['dir']}/{best['file'].replace('.safetensors', '.json')}"))["command"]
 for level, c, r in (("expert", best, expert_ret), ("medium", medium, medium_ret)):
-    src = f"{run}/{c['file']}"
+    src = f"{c['dir']}/{c['file']}"
     shutil.copyfile(src, f"policies/{env}/{level}.safetensors")
     meta = json.load(open(src.replace(".safetensors", ".json")))
     meta["command"] = cmd

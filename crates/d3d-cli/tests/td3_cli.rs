@@ -45,6 +45,8 @@ fn train_resume_and_eval() {
         "metrics.jsonl",
         "checkpoints.jsonl",
         "state/state.json",
+        "state/nets.safetensors",
+        "state/optim.safetensors",
     ] {
         assert!(run.join(f).is_file(), "{f}");
     }

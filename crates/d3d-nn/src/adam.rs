@@ -1,8 +1,8 @@
 //! Adam (Kingma & Ba 2015) and AdamW (Loshchilov & Hutter 2019) with torch's update and
 //! defaults (β = (0.9, 0.999), ε = 1e-8; AdamW's decoupled decay p ← p·(1 − lr·wd) before the
 //! Adam step), whose moments can be saved and restored: `tch::nn::Optimizer` does not expose
-//! them, and a resumed run must continue with the same moments. Used by D3D (no decay) and by
-//! DT / DeFog (decay on Linear weights).
+//! them, and a resumed run must continue with the same moments. Used by D3D, BC and TD3 (no decay)
+//! and by DT / DeFog (decay on Linear weights).
 
 use std::path::Path;
 
@@ -144,17 +144,25 @@ impl Adam {
     pub fn load(&mut self, path: &Path, t: usize) -> Result<(), NnError> {
         let tensors = Tensor::read_safetensors(path)
             .map_err(|e| NnError::file(path, format!("not a readable safetensors file ({e})")))?;
-        let map: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+        self.set_moments(&tensors, t)
+            .map_err(|e| NnError::file(path, e))
+    }
+
+    /// Restores the moments from named tensors as [`Adam::named`] gives them, at step `t`;
+    /// the error names the missing or mis-shaped tensor.
+    pub fn set_moments(&mut self, tensors: &[(String, Tensor)], t: usize) -> Result<(), String> {
+        let map: std::collections::HashMap<&str, &Tensor> =
+            tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
         for a in &mut self.params {
             for (key, dst) in [
                 (format!("m.{}", a.name), &mut a.m),
                 (format!("v.{}", a.name), &mut a.v),
             ] {
                 let src = map
-                    .get(&key)
-                    .ok_or_else(|| NnError::file(path, format!("missing tensor `{key}`")))?;
+                    .get(key.as_str())
+                    .ok_or_else(|| format!("missing tensor `{key}`"))?;
                 if src.size() != dst.size() {
-                    return Err(NnError::file(path, format!("tensor `{key}` mis-shaped")));
+                    return Err(format!("tensor `{key}` mis-shaped"));
                 }
                 tch::no_grad(|| dst.copy_(&src.to_device(dst.device())));
             }

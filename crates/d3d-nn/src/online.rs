@@ -6,9 +6,11 @@
 //! `eval/success_rate` on Adroit, `train/critic_loss`, ...), `checkpoints.jsonl` (one line per
 //! saved policy with its evaluated return and, on Adroit, success rate),
 //! `policy_<step>.safetensors` + `.json` at fixed intervals, and `state/` (all four
-//! networks, the replay buffer and the RNG) so a killed run resumes from its last checkpoint.
-//! What does not carry over on resume: Adam's moment estimates (tch does not expose them) and
-//! the episode in progress (the env restarts with a fresh reset). A run whose
+//! networks, both optimizers' Adam moments, the replay buffer and the RNG) so a killed run
+//! resumes from its last checkpoint. What does not carry over on resume: the episode in
+//! progress (the env restarts with a fresh reset), libtorch's generator behind the
+//! target-smoothing noise (reseeded with the run's seed), and Adam's moments of runs saved before
+//! `state/optim.safetensors` existed (they restart from zero). A run whose
 //! `state/replay.safetensors` is missing (the buffer is large; nets and state are small enough to
 //! keep) resumes with an empty buffer, refilled by the current policy for 10k steps first.
 //!
@@ -75,6 +77,9 @@ pub struct CheckpointRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub eval_success_rate: Option<f64>,
 }
+
+/// Both optimizers' Adam moments in `state/`.
+const OPTIM_FILE: &str = "optim.safetensors";
 
 /// Transitions collected with the current policy before updates resume, when a run resumes
 /// without its replay buffer.
@@ -251,6 +256,10 @@ pub fn train_td3<E: Env>(
             replay_since = st.step;
         }
         td3.updates = st.updates;
+        let optim = state_dir.join(OPTIM_FILE);
+        if optim.is_file() {
+            td3.load_optim(&optim)?;
+        }
         rng = st.rng;
         step = st.step;
         episodes = st.episodes;
@@ -409,6 +418,7 @@ pub fn train_td3<E: Env>(
                 records.push(rec);
                 // resume state last: a kill before this line resumes from the previous one
                 td3.save(&state_dir.join("nets.safetensors"))?;
+                td3.save_optim(&state_dir.join(OPTIM_FILE))?;
                 buffer.save(&state_dir.join("replay.safetensors"))?;
                 let st = ResumeState {
                     step,

@@ -5,6 +5,9 @@
 //! - target policy smoothing: ã = clip(π'(s') + clip(N(0, σ̃), −c, c), low, high);
 //! - delayed updates: the actor (−Q1(s, π(s))) and both target nets (Polyak τ) every d steps.
 //!
+//! Both optimizers are [`crate::adam::Adam`] (torch's Adam, whose moments can be saved), so a
+//! resumed run continues with the moments it stopped with.
+//!
 //! TD3 is the paper's TD3 baseline (trained without drops, frozen, evaluated under drops seeing
 //! the last received observation) and the behaviour policy of d3d's own datasets.
 
@@ -12,9 +15,10 @@ use std::path::Path;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tch::nn::{self, Module, OptimizerConfig};
+use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+use crate::adam::Adam;
 use crate::checkpoint;
 use crate::mlp::Mlp;
 use crate::replay::TransitionBatch;
@@ -148,8 +152,8 @@ pub struct Td3 {
     critic: Critic,
     critic_target_vs: nn::VarStore,
     critic_target: Critic,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
+    actor_opt: Adam,
+    critic_opt: Adam,
     half: Tensor,
     low: Tensor,
     high: Tensor,
@@ -191,8 +195,8 @@ impl Td3 {
         let critic_target =
             Critic::new(critic_target_vs.root() / "q", obs_dim, act_dim, &cfg.hidden);
         critic_target_vs.copy(&critic_vs)?;
-        let actor_opt = nn::Adam::default().build(&actor_vs, cfg.lr)?;
-        let critic_opt = nn::Adam::default().build(&critic_vs, cfg.lr)?;
+        let actor_opt = Adam::new(&actor_vs, |_, _| false);
+        let critic_opt = Adam::new(&critic_vs, |_, _| false);
         let half: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (h - l)).collect();
         Ok(Self {
             cfg,
@@ -250,7 +254,7 @@ impl Td3 {
             q1.mse_loss(&target, tch::Reduction::Mean) + q2.mse_loss(&target, tch::Reduction::Mean);
         self.critic_opt.zero_grad();
         critic_loss.backward();
-        self.critic_opt.step();
+        self.critic_opt.step(self.cfg.lr, 0.0, None);
         self.updates += 1;
         let mut losses = Td3Losses {
             critic: critic_loss.double_value(&[]),
@@ -263,7 +267,7 @@ impl Td3 {
                 .mean(Kind::Float);
             self.actor_opt.zero_grad();
             actor_loss.backward();
-            self.actor_opt.step();
+            self.actor_opt.step(self.cfg.lr, 0.0, None);
             losses.actor = Some(actor_loss.double_value(&[]));
             soft_update(&mut self.critic_target_vs, &self.critic_vs, self.cfg.tau);
             soft_update(&mut self.actor_target_vs, &self.actor_vs, self.cfg.tau);
@@ -284,8 +288,45 @@ impl Td3 {
         )
     }
 
-    /// Loads all four networks saved by [`Td3::save`]. Adam's moments restart from zero (tch
-    /// does not expose the optimizer state).
+    /// Saves both optimizers' moments (`actor.m.<var>`, `critic.v.<var>`, …) atomically.
+    pub fn save_optim(&self, path: &Path) -> Result<(), NnError> {
+        let mut named = Vec::new();
+        for (prefix, opt) in [("actor", &self.actor_opt), ("critic", &self.critic_opt)] {
+            named.extend(
+                opt.named()
+                    .into_iter()
+                    .map(|(k, t)| (format!("{prefix}.{k}"), t)),
+            );
+        }
+        checkpoint::write_tensors(path, &named)
+    }
+
+    /// Restores the moments saved by [`Td3::save_optim`]; call after setting `updates` (the
+    /// critic has taken `updates` Adam steps, the actor one per `policy_freq`).
+    pub fn load_optim(&mut self, path: &Path) -> Result<(), NnError> {
+        let tensors = Tensor::read_safetensors(path)
+            .map_err(|e| NnError::file(path, format!("not a readable safetensors file ({e})")))?;
+        let actor_steps = self.updates / self.cfg.policy_freq.max(1);
+        for (prefix, opt, t) in [
+            ("actor", &mut self.actor_opt, actor_steps),
+            ("critic", &mut self.critic_opt, self.updates),
+        ] {
+            let p = format!("{prefix}.");
+            let own: Vec<(String, Tensor)> = tensors
+                .iter()
+                .filter_map(|(k, v)| {
+                    k.strip_prefix(&p)
+                        .map(|k| (k.to_string(), v.shallow_clone()))
+                })
+                .collect();
+            opt.set_moments(&own, t)
+                .map_err(|e| NnError::file(path, e))?;
+        }
+        Ok(())
+    }
+
+    /// Loads all four networks saved by [`Td3::save`] (the optimizers' moments are
+    /// [`Td3::load_optim`]'s).
     pub fn load(&mut self, path: &Path) -> Result<(), NnError> {
         checkpoint::load(
             path,
@@ -325,6 +366,7 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 mod tests {
     use super::*;
     use crate::replay::ReplayBuffer;
+    use rand::Rng;
 
     #[test]
     fn soft_update_is_polyak_averaging() {
@@ -339,6 +381,88 @@ mod tests {
         for ((x, s), y) in before.iter().zip(&src).zip(&after) {
             assert!((0.25 * s + 0.75 * x - y).abs() < 1e-6);
         }
+    }
+
+    fn weights(td3: &Td3) -> Vec<Vec<f32>> {
+        let mut out = Vec::new();
+        for vs in [&td3.actor_vs, &td3.critic_vs, &td3.critic_target_vs] {
+            let mut vars: Vec<_> = vs.variables().into_iter().collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            for (_, t) in vars {
+                out.push(Vec::try_from(t.flatten(0, -1)).expect("f32"));
+            }
+        }
+        out
+    }
+
+    /// A learner rebuilt from saved nets and optimizer state takes exactly the updates the
+    /// original takes; without the optimizer state (moments from zero) it does not.
+    #[test]
+    fn restored_learner_continues_exactly() {
+        let mut rng = rng(1);
+        let mut buf = ReplayBuffer::new(3, 2, 1000);
+        for _ in 0..500 {
+            let o: Vec<f64> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let a: Vec<f32> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
+            buf.push(&o, &a, rng.random_range(-1.0..1.0), &o, false, false);
+        }
+        let cfg = Td3Config {
+            hidden: vec![16, 16],
+            batch_size: 32,
+            ..Td3Config::default()
+        };
+        let batches: Vec<_> = (0..12)
+            .map(|_| buf.sample(32, &mut rng).expect("batch"))
+            .collect();
+        let make = |seed| Td3::new(cfg.clone(), 3, &[-1.0; 2], &[1.0; 2], seed, Device::Cpu);
+        let mut a = make(0).expect("td3");
+        for b in &batches[..7] {
+            a.update(b).expect("update");
+        }
+        let dir = tempfile::tempdir().expect("tmp");
+        let (nets, optim) = (
+            dir.path().join("nets.safetensors"),
+            dir.path().join("optim.safetensors"),
+        );
+        a.save(&nets).expect("save");
+        a.save_optim(&optim).expect("save optim");
+        let updates = a.updates;
+        let restore = |with_optim: bool| {
+            let mut b = make(9).expect("td3");
+            b.load(&nets).expect("load");
+            b.updates = updates;
+            if with_optim {
+                b.load_optim(&optim).expect("load optim");
+            }
+            b
+        };
+        let (mut exact, mut fresh) = (restore(true), restore(false));
+        // the same target-smoothing noise for all three (libtorch's generator)
+        for (i, b) in batches[7..].iter().enumerate() {
+            for learner in [&mut a, &mut exact, &mut fresh] {
+                tch::manual_seed(100 + i as i64);
+                learner.update(b).expect("update");
+            }
+        }
+        assert!(weights(&exact) == weights(&a), "restored learner diverged");
+        assert!(weights(&fresh) != weights(&a), "moments made no difference");
+        // a file without the critic's moments is refused by name
+        let broken = dir.path().join("broken.safetensors");
+        let actor_only: Vec<_> = a
+            .actor_opt
+            .named()
+            .into_iter()
+            .map(|(k, t)| (format!("actor.{k}"), t))
+            .collect();
+        checkpoint::write_tensors(&broken, &actor_only).expect("write");
+        let err = restore(false)
+            .load_optim(&broken)
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            err.contains("broken.safetensors") && err.contains("m.q"),
+            "{err}"
+        );
     }
 
     #[test]
