@@ -7,6 +7,7 @@
 #
 # Levels, as D4RL's: expert (1M transitions of the expert policy), medium (1M of the medium
 # checkpoint of the same run), medium-expert (the two concatenated, 2M).
+# THREADS=1 passes `--threads 1` to collect (beside other busy jobs; the arrays are the same).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D3D=./target/release/d3d
@@ -23,6 +24,8 @@ for env in "${envs[@]}"; do
     lower=$(echo "$env" | tr 'A-Z' 'a-z')
     extra=()
     if [ "${env%%-*}" = Ant ]; then extra=(--use-contact-forces true); fi
+    threads=()
+    if [ -n "${THREADS:-}" ]; then threads=(--threads "$THREADS"); fi
     for level in expert medium medium-expert; do
         out=data/$lower-$level.hdf5
         if [ $level = medium-expert ]; then
@@ -31,7 +34,7 @@ for env in "${envs[@]}"; do
             cmd="d3d collect --env $env --policy $level --transitions $N --seed $SEED ${extra[*]} --out $out"
         fi
         start=$(date +%s)
-        $D3D ${cmd#d3d }
+        $D3D ${cmd#d3d } "${threads[@]}"
         secs=$(( $(date +%s) - start ))
         info=$($D3D dataset info "$out" --env "$env" --json)
         printf '%s\t%s\t%s\t%s\t%s\n' "$env" "$level" "$info" "$cmd" "$secs" >> "$rows.new"

@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
 # Picks the shipped TD3 policies of a `d3d train-online td3` run and evaluates them:
-#   expert = the checkpoint with the best return in the run's own evaluations (episode seeds
-#            1,000,000+, during training) among those that have a medium partner:
+#   expert = among the 5 checkpoints with the best return in the run's own evaluations
+#            (10 episodes, seeds 1,000,000+, during training), the one with the best mean
+#            over 50 more episodes (seeds 100-149; a 10-episode evaluation hides the rare
+#            falls of a Walker2d policy), among those that have a medium partner:
 #   medium = an earlier checkpoint whose return under `d3d eval` (no drops, 10 episodes,
 #            seed 0) is within 30-50% of the expert's, nearest 1/3 of it (D4RL's medium: a
 #            policy stopped at about 1/3 of expert performance).
 # Copies them to policies/ENV/{expert,medium}.{safetensors,json} and writes their `d3d eval`
-# results to docs/policies/ENV-LEVEL.json (the numbers docs/datasets.md reports).
+# results to docs/policies/ENV-LEVEL.json (the numbers docs/datasets.md reports): the reported
+# episodes (seeds 0-9) take no part in choosing the expert. Hopper-v4 and HalfCheetah-v4 were
+# shipped before the 50-episode step (expert = best training-time return).
 #
 #   scripts/ship_policies.sh ENV RUN_DIR [MORE_RUN_DIRS...]
 #
@@ -21,7 +25,7 @@ shift
 D3D=./target/release/d3d
 mkdir -p "policies/$env" docs/policies
 python3 - "$env" "$D3D" "$@" <<'PY'
-import json, shutil, subprocess, sys, tempfile, tomllib
+import json, os, shutil, subprocess, sys, tempfile, tomllib
 env, d3d, *runs = sys.argv[1:]
 
 def run_key(run):
@@ -52,13 +56,16 @@ for run in runs:
         if l.strip():
             c = json.loads(l)
             c["dir"] = run
-            ck.setdefault(c["step"], c)
+            # a long run keeps only some of its policy files: take each from a sitting that has it
+            if os.path.isfile(f"{run}/{c['file']}"):
+                ck.setdefault(c["step"], c)
 ck = sorted(ck.values(), key=lambda c: c["step"])
 
-def evaluate(c):
+def evaluate(c, episodes=10, seed=0):
     with tempfile.NamedTemporaryFile(suffix=".json") as f:
         subprocess.run([d3d, "eval", "--env", env, "--policy", f"{c['dir']}/{c['file']}", "--drop-rates", "0",
-                        "--episodes", "10", "--seed", "0", "--json", f.name], check=True, capture_output=True)
+                        "--episodes", str(episodes), "--seed", str(seed), "--json", f.name],
+                       check=True, capture_output=True)
         return json.load(open(f.name))["results"][0]["return_mean"]
 
 # the best checkpoint (by its training-time evaluation) that has a medium partner: an earlier
@@ -69,8 +76,13 @@ def ev(c):
         cache[c["step"]] = evaluate(c)
     return cache[c["step"]]
 
+top = sorted(ck, key=lambda c: -c["eval_return_mean"])[:5]
+for c in top:
+    c["selection_return"] = evaluate(c, episodes=50, seed=100)
+    print(f"step {c['step']}: training eval {c['eval_return_mean']:.1f}, "
+          f"50 selection episodes {c['selection_return']:.1f}", file=sys.stderr)
 choice = None
-for best in sorted(ck, key=lambda c: -c["eval_return_mean"]):
+for best in sorted(top, key=lambda c: -c["selection_return"]):
     expert_ret = ev(best)
     cands = []
     for c in ck:
@@ -92,8 +104,10 @@ for level, c, r in (("expert", best, expert_ret), ("medium", medium, medium_ret)
     shutil.copyfile(src, f"policies/{env}/{level}.safetensors")
     meta = json.load(open(src.replace(".safetensors", ".json")))
     meta["command"] = cmd
+    sel = (f", {c['selection_return']:.1f} over the 50 selection episodes (`--seed 100`)"
+           if "selection_return" in c else "")
     meta["selected"] = (f"{level}: the step-{c['step']} checkpoint of that run; return "
-                        f"{c['eval_return_mean']:.1f} in training-time evaluation, {r:.1f} under "
+                        f"{c['eval_return_mean']:.1f} in training-time evaluation{sel}, {r:.1f} under "
                         f"`d3d eval --drop-rates 0 --episodes 10 --seed 0`")
     json.dump(meta, open(f"policies/{env}/{level}.json", "w"), indent=2)
     print(f"{env} {level}: step {c['step']}, training eval {c['eval_return_mean']:.1f}, d3d eval {r:.1f}")

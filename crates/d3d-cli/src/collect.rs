@@ -47,6 +47,13 @@ pub struct CollectArgs {
     /// Ant: the contact-force observation (Ant-v4: 111 dims, as D4RL's ant).
     #[arg(long)]
     use_contact_forces: Option<bool>,
+    /// Threads stepping the envs, also libtorch's intra-op threads (0: one per core). Use 1
+    /// beside other busy jobs: the envs and the policy synchronise every step, and a thread
+    /// that waits for a descheduled one idles (50k Hopper expert transitions on the 2-core VM
+    /// beside two busy jobs: 27-31 s on 1 thread, 40-44 s on 2). The arrays do not depend
+    /// on it.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
     /// Output HDF5 file (written atomically).
     #[arg(long)]
     out: PathBuf,
@@ -177,6 +184,19 @@ fn collect_one(
 }
 
 pub fn run(args: &CollectArgs) -> Result<()> {
+    let threads = match args.threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    };
+    d3d_nn::set_threads(threads);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("--threads")?
+        .install(|| collect(args))
+}
+
+fn collect(args: &CollectArgs) -> Result<()> {
     anyhow::ensure!(args.transitions > 0, "--transitions: must be at least 1");
     anyhow::ensure!(
         args.noise.is_finite() && args.noise >= 0.0,

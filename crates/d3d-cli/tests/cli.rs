@@ -256,3 +256,23 @@ fn plot_writes_png_and_svg_and_rejects_bad_input() {
         &["f.gif", ".png or .svg"],
     );
 }
+
+/// `d3d envs | head -0`: the reader is gone before d3d writes; d3d ends quietly (SIGPIPE, as
+/// other Unix tools), with no panic or backtrace on stderr.
+#[test]
+fn a_closed_stdout_ends_quietly() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .arg("envs")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run d3d");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.is_empty(), "stderr: {err}");
+    assert!(
+        !out.status.success(),
+        "a write to a closed pipe is not a success"
+    );
+}

@@ -74,3 +74,19 @@ fn collect_is_reproducible_and_complete() {
         MetaValue::Str("random,random".into())
     );
 }
+
+/// The thread count changes who steps which env, not the data: the shipped expert (a libtorch
+/// forward per step) on one thread and on two gives identical arrays.
+#[test]
+fn collect_does_not_depend_on_threads() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (a, b) = (dir.path().join("a.hdf5"), dir.path().join("b.hdf5"));
+    collect(&a, &["--policy", "expert", "--seed", "3", "--threads", "1"]);
+    collect(&b, &["--policy", "expert", "--seed", "3", "--threads", "2"]);
+    let (da, db) = (
+        d3d_data::read_d4rl(&a).expect("a"),
+        d3d_data::read_d4rl(&b).expect("b"),
+    );
+    assert_eq!(da.len(), 3000);
+    assert_eq!(da, db, "same seed, same arrays on 1 and 2 threads");
+}
