@@ -57,7 +57,8 @@
 //! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
 //! datasets and algos of the first seed before any of the second), so the tables fill in early.
 //!
-//! Each cell runs as child processes of this executable, with `--threads 1`:
+//! Each cell runs as child processes of this executable on one core (`--threads 1` and
+//! `RAYON_NUM_THREADS=1`, [`child_command`]):
 //! `d3d train --algo A --env ENV --dataset FILE --preset P [--steps N] --seed S --out CELL/run
 //! --threads 1 [--resume]` (`--resume` when `CELL/run/config.toml` exists), then `d3d eval
 //! --run CELL/run --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --dataset NAME
@@ -1235,6 +1236,16 @@ fn die_with_parent(cmd: &mut Command) {
 #[cfg(not(target_os = "linux"))]
 fn die_with_parent(_cmd: &mut Command) {}
 
+/// A cell's child process, `exe args`, on one core: `--threads 1` (in `args`) for libtorch and
+/// `RAYON_NUM_THREADS=1` for the env stepping, so `jobs` cells use `jobs` cores. With the
+/// default two rayon threads a cell's envs wait for a descheduled thread at every step: a D3D
+/// evaluation (`cpu` model, 4 episodes at μ = 0.4) beside two busy jobs took 74 s, 51 s on one.
+fn child_command(exe: &Path, args: &[OsString]) -> Command {
+    let mut cmd = Command::new(exe);
+    cmd.args(args).env("RAYON_NUM_THREADS", "1");
+    cmd
+}
+
 /// Starts `exe args` with stdout and stderr appended to `log` (after a `# ...` header line).
 fn spawn(exe: &Path, args: &[OsString], log: &Path) -> Result<Child> {
     if let Some(dir) = log.parent() {
@@ -1252,8 +1263,8 @@ fn spawn(exe: &Path, args: &[OsString], log: &Path) -> Result<Child> {
     writeln!(out, "# d3d {}", line.join(" "))
         .with_context(|| format!("cannot write {}", log.display()))?;
     let err = out.try_clone()?;
-    let mut cmd = Command::new(exe);
-    cmd.args(args).stdin(Stdio::null()).stdout(out).stderr(err);
+    let mut cmd = child_command(exe, args);
+    cmd.stdin(Stdio::null()).stdout(out).stderr(err);
     die_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("cannot start {}", exe.display()))
@@ -1923,6 +1934,26 @@ mod tests {
             let e = format!("{:#}", parse(&p).err().expect("an error"));
             assert!(e.contains(needle), "{e}");
         }
+    }
+
+    #[test]
+    fn children_run_on_one_core() {
+        let cmd = child_command(
+            Path::new("d3d"),
+            &["eval".into(), "--threads".into(), "1".into()],
+        );
+        let envs: Vec<_> = cmd.get_envs().collect();
+        assert_eq!(
+            envs,
+            vec![(
+                std::ffi::OsStr::new("RAYON_NUM_THREADS"),
+                Some(std::ffi::OsStr::new("1"))
+            )]
+        );
+        assert_eq!(
+            cmd.get_args().collect::<Vec<_>>(),
+            ["eval", "--threads", "1"]
+        );
     }
 
     #[test]
