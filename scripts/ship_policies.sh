@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Picks the shipped TD3 policies of a `d3d train-online td3` run and evaluates them:
-#   expert = among the 5 checkpoints with the best return in the run's own evaluations
-#            (10 episodes, seeds 1,000,000+, during training), the one with the best mean
-#            over 50 more episodes (seeds 100-149; a 10-episode evaluation hides the rare
-#            falls of a Walker2d policy), among those that have a medium partner:
+#   expert = of the 5 checkpoints with the best return in the run's own evaluations (10
+#            episodes, seeds 1,000,000+, during training) that have a medium partner, the one
+#            with the best mean over 50 more episodes (seeds 100-149; a 10-episode evaluation
+#            hides the rare falls of a Walker2d policy);
 #   medium = an earlier checkpoint whose return under `d3d eval` (no drops, 10 episodes,
 #            seed 0) is within 30-50% of the expert's, nearest 1/3 of it (D4RL's medium: a
 #            policy stopped at about 1/3 of expert performance).
@@ -68,21 +68,15 @@ def evaluate(c, episodes=10, seed=0):
                        check=True, capture_output=True)
         return json.load(open(f.name))["results"][0]["return_mean"]
 
-# the best checkpoint (by its training-time evaluation) that has a medium partner: an earlier
-# checkpoint whose `d3d eval` return is within 30-50% of the expert's, nearest 1/3 of it
+# `d3d eval` returns (seeds 0-9), cached; a medium partner of a checkpoint is an earlier one
+# whose return is within 30-50% of the checkpoint's, nearest 1/3 of it
 cache = {}
 def ev(c):
     if c["step"] not in cache:
         cache[c["step"]] = evaluate(c)
     return cache[c["step"]]
 
-top = sorted(ck, key=lambda c: -c["eval_return_mean"])[:5]
-for c in top:
-    c["selection_return"] = evaluate(c, episodes=50, seed=100)
-    print(f"step {c['step']}: training eval {c['eval_return_mean']:.1f}, "
-          f"50 selection episodes {c['selection_return']:.1f}", file=sys.stderr)
-choice = None
-for best in sorted(top, key=lambda c: -c["selection_return"]):
+def partner(best):
     expert_ret = ev(best)
     cands = []
     for c in ck:
@@ -90,13 +84,28 @@ for best in sorted(top, key=lambda c: -c["selection_return"]):
             r = ev(c)
             if 0.3 * expert_ret <= r <= 0.5 * expert_ret:
                 cands.append((abs(r - expert_ret / 3), c, r))
-    if cands:
-        _, medium, medium_ret = min(cands, key=lambda x: x[0])
-        choice = (best, expert_ret, medium, medium_ret)
+    if not cands:
+        print(f"step {best['step']} ({expert_ret:.0f}) has no checkpoint within 30-50% of it", file=sys.stderr)
+        return None
+    _, medium, medium_ret = min(cands, key=lambda x: x[0])
+    return (best, expert_ret, medium, medium_ret)
+
+# the 5 best by training-time evaluation that have a partner, then the best of them over the
+# 50 selection episodes
+pairs = []
+for best in sorted(ck, key=lambda c: -c["eval_return_mean"]):
+    pair = partner(best)
+    if pair is None:
+        continue
+    best["selection_return"] = evaluate(best, episodes=50, seed=100)
+    print(f"step {best['step']}: training eval {best['eval_return_mean']:.1f}, "
+          f"50 selection episodes {best['selection_return']:.1f}", file=sys.stderr)
+    pairs.append(pair)
+    if len(pairs) == 5:
         break
-    print(f"step {best['step']} ({expert_ret:.0f}) has no checkpoint within 30-50% of it", file=sys.stderr)
-if choice is None:
+if not pairs:
     sys.exit(f"no expert/medium pair in {' '.join(runs)}")
+choice = max(pairs, key=lambda p: p[0]["selection_return"])
 best, expert_ret, medium, medium_ret = choice
 cmd = json.load(open(f"{best['dir']}/{best['file'].replace('.safetensors', '.json')}"))["command"]
 for level, c, r in (("expert", best, expert_ret), ("medium", medium, medium_ret)):
