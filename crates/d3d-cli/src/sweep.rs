@@ -86,6 +86,10 @@
 //! `/usr/bin/time -v d3d train ...` (2-core VM): `--preset tiny` on a 0.4 MB dataset 167 MB,
 //! on a 40 MB one 233 MB (the factor 2), d3d `cpu` 248 MB, d3d `paper` 1.74 GB (others: [`cost`]).
 //!
+//! # `--report`
+//! Writes the results below from the cells done so far and runs nothing (no `sweep.jsonl`
+//! events): the tables of a grid that takes several sessions, or of a killed sweep.
+//!
 //! # `--dry-run`
 //! Prints every cell with its status (done; partial, with the step of the run's last
 //! checkpoint; to do), its estimated time and memory, and the sweep's estimated time:
@@ -137,6 +141,10 @@ pub struct SweepArgs {
     /// nothing.
     #[arg(long)]
     dry_run: bool,
+    /// Write results.md, results.json and the figures from the cells done so far; run
+    /// nothing (a grid that takes several sessions, or a sweep that was killed).
+    #[arg(long, conflicts_with = "dry_run")]
+    report: bool,
     /// Cells at once (default: the sweep file's `jobs`, else the number of cores).
     #[arg(long)]
     jobs: Option<usize>,
@@ -1022,7 +1030,11 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         dry_run(&sw, &cells, jobs);
         return Ok(());
     }
-    let failures = run_cells(&sw, &cells, jobs)?;
+    let failures = if args.report {
+        Vec::new()
+    } else {
+        run_cells(&sw, &cells, jobs)?
+    };
     let report = report(&sw, &cells)?;
     println!(
         "results: {} ({} table{}), {}",

@@ -412,6 +412,14 @@ fn killed_sweep_resumes_only_unfinished_cells() {
     assert!(line("D3D/seed1").starts_with("to do"), "{text}");
     assert!(text.contains("1 done, 1 partial, 1 to do"), "{text}");
 
+    // --report: the tables of the done cells, nothing run (no events, the partial run untouched)
+    ok(&d3d(&["sweep", "--config", s(&config), "--report"]));
+    let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
+    assert!(md.contains("| TD3"), "{md}");
+    assert_eq!(events(&out, 0).len(), ev.len(), "--report ran cells");
+    assert_eq!(step(&seed0.join("run")), killed_at);
+    assert!(!seed0.join("results.json").exists());
+
     ok(&d3d(&["sweep", "--config", s(&config)]));
     let ev = events(&out, 1);
     assert_eq!(of(&ev, "skip", "Hopper-v4/TD3").len(), 1);
