@@ -413,10 +413,12 @@ fn killed_sweep_resumes_only_unfinished_cells() {
     assert!(text.contains("1 done, 1 partial, 1 to do"), "{text}");
 
     // --report: the tables of the done cells, nothing run (no events, the partial run untouched)
+    let log = || std::fs::read_to_string(out.join("sweep.jsonl")).expect("sweep.jsonl");
+    let log_before = log();
     ok(&d3d(&["sweep", "--config", s(&config), "--report"]));
     let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
     assert!(md.contains("| TD3"), "{md}");
-    assert_eq!(events(&out, 0).len(), ev.len(), "--report ran cells");
+    assert_eq!(log(), log_before, "--report logged events");
     assert_eq!(step(&seed0.join("run")), killed_at);
     assert!(!seed0.join("results.json").exists());
 
