@@ -185,7 +185,7 @@ fn collect_one(
 
 pub fn run(args: &CollectArgs) -> Result<()> {
     let threads = match args.threads {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        0 => crate::cores(),
         n => n,
     };
     d3d_nn::set_threads(threads);

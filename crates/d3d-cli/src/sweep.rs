@@ -1024,8 +1024,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     }
     let sw = parse(&args.config)?;
     let cells = cells(&sw);
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let jobs = args.jobs.or(sw.jobs).unwrap_or(cores);
+    let jobs = args.jobs.or(sw.jobs).unwrap_or_else(crate::cores);
     if args.dry_run {
         dry_run(&sw, &cells, jobs);
         return Ok(());
