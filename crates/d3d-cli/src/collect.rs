@@ -224,7 +224,8 @@ fn collect(args: &CollectArgs) -> Result<()> {
     let mut dims = (spec.obs_dim, spec.act_dim, 0, 0);
     for (j, name) in parts.iter().enumerate() {
         bar.set_message(format!("{} {name}", args.env));
-        let path = crate::eval::resolve_policy(name, &args.env);
+        let path = crate::eval::resolve_policy(name, &args.env)
+            .with_context(|| format!("--policy {name}"))?;
         let policy = path
             .as_deref()
             .map(|p| {

@@ -106,16 +106,32 @@ fn policies_dir() -> PathBuf {
         .unwrap_or(built)
 }
 
-/// `--policy`: `random`, a shipped level (`expert`, `medium`) of the env, or a policy file.
-pub(crate) fn resolve_policy(policy: &str, env: &str) -> Option<PathBuf> {
+/// `--policy`: `random` (`None`), a shipped level (`expert`, `medium`) of the env, or a policy
+/// file (not checked here). A level the env does not ship is an error naming the envs that
+/// ship it (or, for an unknown env, the known IDs).
+pub(crate) fn resolve_policy(policy: &str, env: &str) -> Result<Option<PathBuf>> {
+    let level = |dir: &Path, env: &str| dir.join(env).join(format!("{policy}.safetensors"));
     match policy {
-        "random" => None,
-        "expert" | "medium" => Some(
-            policies_dir()
-                .join(env)
-                .join(format!("{policy}.safetensors")),
-        ),
-        path => Some(PathBuf::from(path)),
+        "random" => Ok(None),
+        "expert" | "medium" => {
+            let dir = policies_dir();
+            let path = level(&dir, env);
+            if path.is_file() {
+                return Ok(Some(path));
+            }
+            // an unknown ID is the likelier mistake: say that first
+            d3d_mujoco::make(env, &EnvOptions::default())?;
+            let shipped: Vec<_> = d3d_mujoco::env_ids()
+                .filter(|e| level(&dir, e).is_file())
+                .collect();
+            anyhow::bail!(
+                "no shipped {policy} policy for {env} ({} has none; shipped for: {}); give a \
+                 policy file instead",
+                dir.display(),
+                shipped.join(", ")
+            )
+        }
+        path => Ok(Some(PathBuf::from(path))),
     }
 }
 
@@ -579,7 +595,11 @@ fn run_policy(
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
     let (flag, policy_path) = match bc_run {
         Some(dir) => ("--run", Some(dir.join(d3d_nn::bc::POLICY_FILE))),
-        None => ("--policy", resolve_policy(&args.policy, &env_guess)),
+        None => (
+            "--policy",
+            resolve_policy(&args.policy, &env_guess)
+                .with_context(|| format!("--policy {}", args.policy))?,
+        ),
     };
     let policy = policy_path
         .as_deref()

@@ -646,7 +646,9 @@ fn parse(path: &Path) -> Result<Sweep> {
                     ),
                 ));
             }
-            if let Some(p) = crate::eval::resolve_policy(policy, &task.env) {
+            let resolved = crate::eval::resolve_policy(policy, &task.env)
+                .map_err(|e| keys.error("policy", format!("{policy}: {e:#}")))?;
+            if let Some(p) = resolved {
                 if !p.is_file() {
                     return Err(keys.error(
                         "policy",

@@ -180,6 +180,63 @@ fn unknown_env_is_rejected() {
     );
 }
 
+/// `--policy expert|medium` for an env that ships no such policy names the envs that do (and an
+/// unknown env says so), in eval and collect, instead of a missing-file error.
+#[test]
+fn a_level_the_env_does_not_ship_is_rejected() {
+    assert_bad_input(
+        &d3d(&[
+            "eval",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "medium",
+            "--episodes",
+            "1",
+        ]),
+        &[
+            "--policy medium",
+            "no shipped medium policy for Hopper-v5",
+            "Hopper-v4",
+        ],
+    );
+    assert_bad_input(
+        &d3d(&[
+            "eval",
+            "--env",
+            "Nope-v0",
+            "--policy",
+            "expert",
+            "--episodes",
+            "1",
+        ]),
+        &["--policy expert", "unknown env ID `Nope-v0`"],
+    );
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = dir.path().join("x.hdf5");
+    assert_bad_input(
+        &d3d(&[
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "expert",
+            "--transitions",
+            "10",
+            "--seed",
+            "0",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ]),
+        &[
+            "--policy expert",
+            "no shipped expert policy for Hopper-v5",
+            "Hopper-v4",
+        ],
+    );
+    assert!(!out.exists(), "no file written");
+}
+
 /// A CUDA device that is not there is a one-line error naming --device, not a libtorch panic
 /// (cuda:99: no machine has it; on a CPU-only build every cuda device is refused).
 #[test]
