@@ -110,14 +110,14 @@ fn main() -> ExitCode {
     }
 }
 
-/// A clap error's message on one line: its first paragraph (the message and the arguments it
-/// names), without the usage and the hint below it.
 /// The number of cores this process may use (1 if unknown): the default of `collect --threads 0`
 /// and of `sweep --jobs`.
 pub(crate) fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// A clap error's message on one line: its first paragraph (the message and the arguments it
+/// names), without the usage and the hint below it.
 fn clap_one_line(text: &str) -> String {
     let para: Vec<&str> = text
         .trim()
