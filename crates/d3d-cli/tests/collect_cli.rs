@@ -7,7 +7,17 @@ use std::process::Command;
 use d3d_core::MetaValue;
 
 fn collect(out: &std::path::Path, extra: &[&str]) {
-    let o = Command::new(env!("CARGO_BIN_EXE_d3d"))
+    collect_with(out, extra, None);
+}
+
+/// `d3d collect` with `MKL_CBWR` unset (None) or set to a value.
+fn collect_with(out: &std::path::Path, extra: &[&str], mkl_cbwr: Option<&str>) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_d3d"));
+    match mkl_cbwr {
+        Some(v) => cmd.env("MKL_CBWR", v),
+        None => cmd.env_remove("MKL_CBWR"),
+    };
+    let o = cmd
         .args([
             "collect",
             "--env",
@@ -89,4 +99,31 @@ fn collect_does_not_depend_on_threads() {
     );
     assert_eq!(da.len(), 3000);
     assert_eq!(da, db, "same seed, same arrays on 1 and 2 threads");
+}
+
+/// Collect pins MKL's code path (`MKL_CBWR=COMPATIBLE`, the same on every x86-64 CPU) unless
+/// the caller chose one: a run with it unset gives the arrays of a run that sets it, and the
+/// file records the path. On the 2-core AMD EPYC VM the CPU's own path (`AUTO`) gives other
+/// arrays for the same seed (100k Hopper expert transitions: return 2947.5 ± 292.4 against
+/// 2944.6 ± 382.3 pinned), which this test does not assert: on some CPU the two may agree.
+#[test]
+fn collect_pins_the_mkl_path() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (a, b, c) = (
+        dir.path().join("a.hdf5"),
+        dir.path().join("b.hdf5"),
+        dir.path().join("c.hdf5"),
+    );
+    let args = ["--policy", "expert", "--seed", "4", "--threads", "1"];
+    collect_with(&a, &args, None);
+    collect_with(&b, &args, Some("COMPATIBLE"));
+    collect_with(&c, &args, Some("AUTO"));
+    let (da, db, dc) = (
+        d3d_data::read_d4rl(&a).expect("a"),
+        d3d_data::read_d4rl(&b).expect("b"),
+        d3d_data::read_d4rl(&c).expect("c"),
+    );
+    assert_eq!(da, db, "MKL_CBWR unset runs as COMPATIBLE");
+    assert_eq!(da.metadata["mkl_cbwr"], MetaValue::Str("COMPATIBLE".into()));
+    assert_eq!(dc.metadata["mkl_cbwr"], MetaValue::Str("AUTO".into()));
 }
