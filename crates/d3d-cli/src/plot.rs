@@ -138,6 +138,32 @@ const COLORS: [(u8, u8, u8); 10] = [
     (23, 190, 207),
 ];
 
+/// The y axis of a figure, before padding: every mean, and the confidence bands as far as half
+/// the means' spread beyond them (at least 5% of the largest |mean|, and 1). `true` when a band
+/// reaches further and is cut at the axis. A Student-t band over two or three seeds (t = 12.7
+/// and 4.3) can be ten times the spread of the means, and an axis fitted to it flattens the
+/// lines that are the figure's point (results/fig4 with two seeds of each method: bands from
+/// −300 to 440 around means of 3 to 95).
+fn y_range(series: &[Series]) -> (f64, f64, bool) {
+    let pts = || series.iter().flat_map(|s| s.points.iter());
+    let (mut mlo, mut mhi, mut blo, mut bhi) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for (_, m, c) in pts() {
+        mlo = mlo.min(*m);
+        mhi = mhi.max(*m);
+        blo = blo.min(m - c);
+        bhi = bhi.max(m + c);
+    }
+    let biggest = pts().map(|(_, m, _)| m.abs()).fold(0.0f64, f64::max);
+    let reach = ((mhi - mlo) * 0.5).max(biggest * 0.05).max(1.0);
+    let (lo, hi) = (blo.max(mlo - reach), bhi.min(mhi + reach));
+    (lo, hi, lo > blo || hi < bhi)
+}
+
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, plotters::coord::Shift>,
     series: &[Series],
@@ -148,15 +174,15 @@ where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for s in series {
-        for (_, m, c) in &s.points {
-            lo = lo.min(m - c);
-            hi = hi.max(m + c);
-        }
-    }
+    let (lo, hi, cut) = y_range(series);
     let pad = ((hi - lo) * 0.08).max(1.0);
     let (lo, hi) = (lo - pad, hi + pad);
+    let y_desc = match (raw, cut) {
+        (true, false) => "return",
+        (true, true) => "return (bands cut at the axis)",
+        (false, false) => "normalized score",
+        (false, true) => "normalized score (bands cut at the axis)",
+    };
     let xmax = series
         .iter()
         .flat_map(|s| s.points.iter().map(|p| p.0))
@@ -172,7 +198,7 @@ where
     chart
         .configure_mesh()
         .x_desc("drop rate μ")
-        .y_desc(if raw { "return" } else { "normalized score" })
+        .y_desc(y_desc)
         .label_style(("sans-serif", 16))
         .axis_desc_style(("sans-serif", 18))
         .draw()
@@ -180,8 +206,16 @@ where
     for (i, s) in series.iter().enumerate() {
         let (r, g, b) = COLORS[i % COLORS.len()];
         let color = RGBColor(r, g, b).to_rgba();
-        let upper: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m + c)).collect();
-        let mut band: Vec<(f64, f64)> = s.points.iter().map(|(x, m, c)| (*x, m - c)).collect();
+        let upper: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .map(|(x, m, c)| (*x, (m + c).min(hi)))
+            .collect();
+        let mut band: Vec<(f64, f64)> = s
+            .points
+            .iter()
+            .map(|(x, m, c)| (*x, (m - c).max(lo)))
+            .collect();
         band.extend(upper.iter().rev());
         chart
             .draw_series(std::iter::once(Polygon::new(
@@ -309,5 +343,35 @@ mod tests {
             assert_eq!(xs, [0.0, 0.4, 0.8], "{}", s.label);
         }
         assert_eq!(title, "Hopper-v4 — medium-expert");
+    }
+
+    fn series(points: &[(f64, f64, f64)]) -> Series {
+        Series {
+            label: "m".into(),
+            points: points.to_vec(),
+        }
+    }
+
+    /// Bands within reach of the means are shown whole; a two-seed Student-t band ten times
+    /// wider than the means' spread is cut at half that spread beyond them.
+    #[test]
+    fn the_axis_fits_the_means_and_cuts_wild_bands() {
+        let narrow = [series(&[
+            (0.0, 90.0, 5.0),
+            (0.4, 40.0, 8.0),
+            (0.8, 10.0, 3.0),
+        ])];
+        assert_eq!(y_range(&narrow), (7.0, 95.0, false));
+        let wide = [
+            series(&[(0.0, 95.0, 1.0), (0.8, 2.0, 1.0)]),
+            series(&[(0.0, 66.0, 373.0), (0.8, 3.0, 5.0)]),
+        ];
+        let (lo, hi, cut) = y_range(&wide);
+        assert!(cut);
+        assert!((lo - (2.0 - 46.5)).abs() < 1e-9, "{lo}");
+        assert!((hi - (95.0 + 46.5)).abs() < 1e-9, "{hi}");
+        // one point without a band: just that point (`draw` pads the axis)
+        let (lo, hi, cut) = y_range(&[series(&[(0.0, 0.0, 0.0)])]);
+        assert_eq!((lo, hi, cut), (0.0, 0.0, false));
     }
 }
