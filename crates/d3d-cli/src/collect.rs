@@ -7,14 +7,12 @@
 //! d3d version, mkl_cbwr). The last episode is cut at `--transitions` (kept, read back as
 //! truncated).
 //!
-//! Same arrays on every x86-64 CPU, not only on one machine: libtorch's matrix products go
-//! through MKL, which picks its code path by CPU, and a batched policy forward that differs in
-//! its last bit changes the rollouts from there on (Hopper expert, 1M transitions, seed 0: 1,017
-//! episodes on the machine of docs/datasets.md's first table, 1,019 on a 2-core AMD EPYC with
-//! AVX2 only, 2026-12-17). `run` pins the path MKL documents as giving the same results on all
-//! of them, `MKL_CBWR=COMPATIBLE` (Intel's "Conditional Numerical Reproducibility"), unless the
-//! caller set `MKL_CBWR`, and records it as metadata/mkl_cbwr. Its cost here is noise: 100k
-//! Hopper expert transitions on one thread in 19.7 and 22.3 s against 19.6 and 20.6 s.
+//! Same arrays on every x86-64 CPU, not only on one machine: `run` pins MKL's code path
+//! ([`crate::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a batched policy
+//! forward that differs in its last bit changes the rollouts from there on (Hopper expert, 1M
+//! transitions, seed 0: 1,017 episodes on the machine of docs/datasets.md's first table, 1,019
+//! on a 2-core AMD EPYC with AVX2 only, 2026-12-17). Its cost here is noise: 100k Hopper expert
+//! transitions on one thread in 19.7 and 22.3 s pinned against 19.6 and 20.6 s.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -193,24 +191,8 @@ fn collect_one(
     Ok((out, dims))
 }
 
-/// The MKL code path collect pins (the module's doc says why).
-const MKL_CBWR: &str = "COMPATIBLE";
-
-/// Sets `MKL_CBWR` to [`MKL_CBWR`] unless the caller set it, and returns the value in force.
-/// MKL reads it once, at its first call: this must run before any libtorch operation and
-/// before other threads start (it changes the process environment).
-fn pin_mkl_path() -> String {
-    match std::env::var("MKL_CBWR") {
-        Ok(v) if !v.trim().is_empty() => v,
-        _ => {
-            std::env::set_var("MKL_CBWR", MKL_CBWR);
-            MKL_CBWR.to_string()
-        }
-    }
-}
-
 pub fn run(args: &CollectArgs) -> Result<()> {
-    let cbwr = pin_mkl_path();
+    let cbwr = crate::pin_mkl_path();
     let threads = match args.threads {
         0 => crate::cores(),
         n => n,

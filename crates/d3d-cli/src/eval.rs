@@ -5,7 +5,9 @@
 //! Baseline policies (frozen TD3, random) see the last received observation when a frame is
 //! dropped (`hold`). `--run DIR` evaluates a trained D3D run folder (Algorithm 1) with each
 //! `--estimation` mode (iterative, direct, hold) at each drop rate, or a DT / DeFog run folder
-//! (last received observation; DeFog also sees the drop span).
+//! (last received observation; DeFog also sees the drop span). MKL's code path is pinned
+//! ([`crate::pin_mkl_path`], `mkl_cbwr` in the JSON), so a score does not depend on which
+//! x86-64 CPU ran it.
 
 use std::path::{Path, PathBuf};
 
@@ -345,6 +347,7 @@ fn write_results(
         "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
         "seed": args.seed,
         "episodes": args.episodes,
+        "mkl_cbwr": std::env::var("MKL_CBWR").ok(),
         "results": results,
     });
     if let (Some(b), serde_json::Value::Object(e)) = (body.as_object_mut(), extra) {
@@ -562,6 +565,7 @@ fn run_dt(
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
+    crate::pin_mkl_path();
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
     d3d_nn::set_threads(args.threads);
     let device = crate::train_online::parse_device(&args.device)?;

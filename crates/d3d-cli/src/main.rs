@@ -110,6 +110,28 @@ fn main() -> ExitCode {
     }
 }
 
+/// MKL's code path for libtorch's matrix products, pinned by `d3d collect` and `d3d eval`.
+const MKL_CBWR: &str = "COMPATIBLE";
+
+/// Sets `MKL_CBWR` to `COMPATIBLE` unless the caller set it, and returns the value in force.
+/// MKL picks its code path by CPU, so the same network gives results that differ in their last
+/// bits from one kind of x86-64 CPU to another, and the episodes of a rollout part from there
+/// on; `COMPATIBLE` is the path MKL documents as giving the same results on all of them (Intel's
+/// "conditional numerical reproducibility"). Measured on the 2-core AMD EPYC (AVX2), one
+/// thread: a 100k-transition Hopper collect costs the same; a DT evaluation (10 episodes at
+/// μ = 0.4) 1.35–1.5× the time; a DT training step 1.6×, which is why training is not pinned.
+/// MKL reads the variable once, at its first call: this runs before any libtorch operation and
+/// before other threads start (it changes the process environment).
+pub(crate) fn pin_mkl_path() -> String {
+    match std::env::var("MKL_CBWR") {
+        Ok(v) if !v.trim().is_empty() => v,
+        _ => {
+            std::env::set_var("MKL_CBWR", MKL_CBWR);
+            MKL_CBWR.to_string()
+        }
+    }
+}
+
 /// The number of cores this process may use (1 if unknown): the default of `collect --threads 0`
 /// and of `sweep --jobs`.
 pub(crate) fn cores() -> usize {

@@ -318,3 +318,40 @@ fn save_replay_writes_every_transition_in_order() {
     );
     assert!(!lost.exists());
 }
+
+/// `d3d eval` pins MKL's code path (`MKL_CBWR=COMPATIBLE`) unless the caller chose one: a run
+/// with it unset gives the returns of a run that sets it, and the JSON says which path ran. (On
+/// the 2-core AMD EPYC VM the CPU's own path, `AUTO`, gives other returns for the shipped
+/// Hopper expert: 3060.8 against 3054.0 over these 10 episodes, batched in one forward; with
+/// 2 episodes both paths give the same. Not asserted, as on some CPU the two may agree.)
+#[test]
+fn eval_pins_the_mkl_path() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run = |name: &str, cbwr: Option<&str>| {
+        let out = dir.path().join(name);
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_d3d"));
+        match cbwr {
+            Some(v) => cmd.env("MKL_CBWR", v),
+            None => cmd.env_remove("MKL_CBWR"),
+        };
+        let o = cmd
+            .args(["eval", "--env", "Hopper-v4", "--policy", "expert"])
+            .args(["--drop-rates", "0", "--episodes", "10", "--seed", "0"])
+            .args(["--threads", "1", "--json", s(&out)])
+            .output()
+            .expect("run d3d");
+        ok(&o);
+        read_json(&out)
+    };
+    let (a, b, c) = (
+        run("a.json", None),
+        run("b.json", Some("COMPATIBLE")),
+        run("c.json", Some("AUTO")),
+    );
+    assert_eq!(
+        a["results"], b["results"],
+        "MKL_CBWR unset runs as COMPATIBLE"
+    );
+    assert_eq!(a["mkl_cbwr"], "COMPATIBLE");
+    assert_eq!(c["mkl_cbwr"], "AUTO");
+}
