@@ -192,7 +192,7 @@ fn collect_one(
 }
 
 pub fn run(args: &CollectArgs) -> Result<()> {
-    let cbwr = crate::pin_mkl_path();
+    crate::pin_mkl_path();
     let threads = match args.threads {
         0 => crate::cores(),
         n => n,
@@ -202,10 +202,10 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         .num_threads(threads)
         .build()
         .context("--threads")?
-        .install(|| collect(args, &cbwr))
+        .install(|| collect(args))
 }
 
-fn collect(args: &CollectArgs, cbwr: &str) -> Result<()> {
+fn collect(args: &CollectArgs) -> Result<()> {
     anyhow::ensure!(args.transitions > 0, "--transitions: must be at least 1");
     anyhow::ensure!(
         args.noise.is_finite() && args.noise >= 0.0,
@@ -281,7 +281,9 @@ fn collect(args: &CollectArgs, cbwr: &str) -> Result<()> {
         "d3d_version".to_string(),
         MetaValue::Str(env!("CARGO_PKG_VERSION").to_string()),
     );
-    meta.insert("mkl_cbwr".to_string(), MetaValue::Str(cbwr.to_string()));
+    if let Some(v) = crate::mkl_cbwr() {
+        meta.insert("mkl_cbwr".to_string(), MetaValue::Str(v));
+    }
     if let Some(c) = args.use_contact_forces {
         meta.insert("use_contact_forces".to_string(), MetaValue::Bool(c));
     }

@@ -347,7 +347,7 @@ fn write_results(
         "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
         "seed": args.seed,
         "episodes": args.episodes,
-        "mkl_cbwr": std::env::var("MKL_CBWR").ok(),
+        "mkl_cbwr": crate::mkl_cbwr(),
         "results": results,
     });
     if let (Some(b), serde_json::Value::Object(e)) = (body.as_object_mut(), extra) {

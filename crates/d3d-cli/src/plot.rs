@@ -145,20 +145,20 @@ const COLORS: [(u8, u8, u8); 10] = [
 /// lines that are the figure's point (results/fig4 with two seeds of each method: bands from
 /// −300 to 440 around means of 3 to 95).
 fn y_range(series: &[Series]) -> (f64, f64, bool) {
-    let pts = || series.iter().flat_map(|s| s.points.iter());
-    let (mut mlo, mut mhi, mut blo, mut bhi) = (
+    let (mut mlo, mut mhi, mut blo, mut bhi, mut biggest) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
         f64::INFINITY,
         f64::NEG_INFINITY,
+        0.0f64,
     );
-    for (_, m, c) in pts() {
+    for (_, m, c) in series.iter().flat_map(|s| s.points.iter()) {
         mlo = mlo.min(*m);
         mhi = mhi.max(*m);
         blo = blo.min(m - c);
         bhi = bhi.max(m + c);
+        biggest = biggest.max(m.abs());
     }
-    let biggest = pts().map(|(_, m, _)| m.abs()).fold(0.0f64, f64::max);
     let reach = ((mhi - mlo) * 0.5).max(biggest * 0.05).max(1.0);
     let (lo, hi) = (blo.max(mlo - reach), bhi.min(mhi + reach));
     (lo, hi, lo > blo || hi < bhi)
