@@ -107,7 +107,9 @@
 //! estimations), columns = drop rates, entries = D4RL normalized score (raw return where the
 //! task has no reference scores), mean over the seeds of each seed's mean ± the 95% Student t
 //! CI over seeds, and the seeds done; a method with a single seed done (td3 always) shows the
-//! CI over its episodes instead, marked "(1 seed: CI over episodes)". One figure per task and
+//! CI over its episodes instead, marked "(1 seed: CI over episodes)". Below each table, for the
+//! methods with several seeds, each seed's own mean and which training seed it is (results.json:
+//! `per_seed` per point, `seeds` per method, in the same order). One figure per task and
 //! dataset, `<out>/fig-<env>-<dataset>.png` and `.svg` (the layout of `d3d plot`), and the
 //! aggregate as `<out>/results.json`. A failed cell does not stop the others: the sweep
 //! reports each failed cell and its log's last error line at the end and exits 2.
@@ -686,7 +688,11 @@ struct Cell {
     /// Trained cells only.
     dataset: Option<usize>,
     algo: usize,
+    /// The seed this cell trains with (trained cells only).
     seed: Option<u64>,
+    /// The training seed of the cell's model, for the report: `seed`, or a pretrained run's
+    /// (its config.toml); `None` for frozen policies.
+    train_seed: Option<u64>,
 }
 
 impl Cell {
@@ -719,6 +725,7 @@ fn cells(sw: &Sweep) -> Vec<Cell> {
                     dataset: None,
                     algo: ai,
                     seed: None,
+                    train_seed: None,
                 });
             }
             for r in a.runs.iter().flatten().filter(|r| r.env == t.env) {
@@ -734,6 +741,7 @@ fn cells(sw: &Sweep) -> Vec<Cell> {
                     dataset: Some(di),
                     algo: ai,
                     seed: None,
+                    train_seed: r.seed,
                 });
             }
         }
@@ -752,6 +760,7 @@ fn cells(sw: &Sweep) -> Vec<Cell> {
                             dataset: Some(di),
                             algo: ai,
                             seed: Some(seed),
+                            train_seed: Some(seed),
                         });
                     }
                 }
@@ -1631,6 +1640,9 @@ struct MethodRow {
     /// `seeds` (Student t over the seeds' means), `episodes` (one seed: its episode CI), or
     /// `none` (no seed done).
     ci: &'static str,
+    /// The training seed of each done cell, in the order of every point's `per_seed`
+    /// (`null` where unknown: a frozen policy, a pretrained run without a seed in its config).
+    seeds: Vec<Option<u64>>,
     points: Vec<Point>,
 }
 
@@ -1678,8 +1690,15 @@ fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
                     continue;
                 }
                 let member = members(ai);
-                let done: Vec<&EvalFile> =
-                    member.iter().filter_map(|&i| loaded[i].as_ref()).collect();
+                let done_cells: Vec<usize> = member
+                    .iter()
+                    .copied()
+                    .filter(|&i| loaded[i].is_some())
+                    .collect();
+                let done: Vec<&EvalFile> = done_cells
+                    .iter()
+                    .filter_map(|&i| loaded[i].as_ref())
+                    .collect();
                 for &est in &a.estimation {
                     let points = sw
                         .drop_rates
@@ -1723,6 +1742,7 @@ fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
                             1 => "episodes",
                             _ => "seeds",
                         },
+                        seeds: done_cells.iter().map(|&i| cells[i].train_seed).collect(),
                         points,
                     });
                 }
@@ -1825,9 +1845,43 @@ fn markdown(r: &Report) -> String {
             };
             s += &format!(" {}/{}{note} |\n", m.seeds_done, m.seeds_total);
         }
+        if t.methods.iter().any(|m| m.seeds_done > 1) {
+            s += &per_seed_table(r, t);
+        }
         if let Some(png) = t.figures.iter().find(|f| f.ends_with(".png")) {
             s += &format!("\n![{title}]({png})\n");
         }
+    }
+    s
+}
+
+/// Each training seed's own mean (over its episodes), for the methods with several seeds: the
+/// spread a mean ± CI over three seeds summarises.
+fn per_seed_table(r: &Report, t: &ResultTable) -> String {
+    let mut s = String::from(
+        "\nPer training seed (each seed's mean over its episodes, in the order of the last \
+         column):\n\n| method |",
+    );
+    for rate in &r.drop_rates {
+        s += &format!(" μ = {rate} |");
+    }
+    s += " training seeds |\n|---|";
+    for _ in &r.drop_rates {
+        s += "---:|";
+    }
+    s += "---|\n";
+    for m in t.methods.iter().filter(|m| m.seeds_done > 1) {
+        s += &format!("| {} |", m.method);
+        for p in &m.points {
+            let v: Vec<String> = p.per_seed.iter().map(|x| format!("{x:.1}")).collect();
+            s += &format!(" {} |", v.join(" / "));
+        }
+        let seeds: Vec<String> = m
+            .seeds
+            .iter()
+            .map(|x| x.map_or_else(|| "?".to_string(), |x| x.to_string()))
+            .collect();
+        s += &format!(" {} |\n", seeds.join(", "));
     }
     s
 }

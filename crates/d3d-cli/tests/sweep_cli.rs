@@ -114,6 +114,12 @@ fn sweep_runs_the_grid_then_skips_it() {
         assert_eq!(m["seeds_done"], seeds, "{m}");
         assert_eq!(m["seeds_total"], seeds, "{m}");
         assert_eq!(m["ci"], if td3 { "episodes" } else { "seeds" }, "{m}");
+        let want_seeds = if td3 {
+            serde_json::json!([null])
+        } else {
+            serde_json::json!([0, 1])
+        };
+        assert_eq!(m["seeds"], want_seeds, "{m}");
         let points = m["points"].as_array().expect("points");
         assert_eq!(points.len(), 2);
         for (p, rate) in points.iter().zip([0.0, 0.5]) {
@@ -158,6 +164,29 @@ fn sweep_runs_the_grid_then_skips_it() {
     }
     assert!(md.contains(" 2/2 |"), "{md}");
     assert!(md.contains(" 1/1 (1 seed: CI over episodes) |"), "{md}");
+    // the per-seed table: each seed's own mean, as in the cells' results.json
+    assert!(
+        md.contains("| method | μ = 0 | μ = 0.5 | training seeds |"),
+        "{md}"
+    );
+    let d3d_direct = format!(
+        "| D3D-direct | {} | {:.1} / {:.1} | 0, 1 |",
+        methods[1]["points"][0]["per_seed"]
+            .as_array()
+            .expect("per_seed")
+            .iter()
+            .map(|v| format!("{:.1}", v.as_f64().expect("number")))
+            .collect::<Vec<_>>()
+            .join(" / "),
+        norm(&cell0, "direct"),
+        norm(&cell1, "direct"),
+    );
+    assert!(md.contains(&d3d_direct), "{d3d_direct}: {md}");
+    assert_eq!(
+        md.matches("| TD3 | ").count(),
+        1,
+        "one seed: no per-seed row: {md}"
+    );
     let png = std::fs::read(out.join("fig-Hopper-v4-random.png")).expect("png");
     assert!(png.starts_with(b"\x89PNG"));
     let svg = std::fs::read_to_string(out.join("fig-Hopper-v4-random.svg")).expect("svg");
@@ -270,6 +299,13 @@ fn pretrained_runs_are_evaluated_not_trained() {
     );
     let md = std::fs::read_to_string(out.join("results.md")).expect("results.md");
     assert!(md.contains(" 2/2 |"), "{md}");
+    // the pretrained run is its config's seed 0 in the per-seed columns, then the trained seed 1
+    let agg = read_json(&out.join("results.json"));
+    assert_eq!(
+        agg["tables"][0]["methods"][0]["seeds"],
+        serde_json::json!([0, 1])
+    );
+    assert!(md.contains(" | 0, 1 |\n"), "{md}");
     assert_eq!(
         std::fs::read(run.join("model.safetensors")).expect("weights"),
         before
