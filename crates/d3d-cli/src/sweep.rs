@@ -1820,15 +1820,7 @@ fn markdown(r: &Report) -> String {
         if t.score == "return" {
             s += "(raw returns: no reference scores for this task)\n\n";
         }
-        s += "| method |";
-        for rate in &r.drop_rates {
-            s += &format!(" μ = {rate} |");
-        }
-        s += " seeds |\n|---|";
-        for _ in &r.drop_rates {
-            s += "---:|";
-        }
-        s += "---|\n";
+        s += &table_header(&r.drop_rates, "seeds");
         for m in &t.methods {
             s += &format!("| {} |", m.method);
             for p in &m.points {
@@ -1855,21 +1847,27 @@ fn markdown(r: &Report) -> String {
     s
 }
 
+/// A markdown table's header: `method`, one column per drop rate, then `last`.
+fn table_header(drop_rates: &[f64], last: &str) -> String {
+    let mut s = String::from("| method |");
+    for rate in drop_rates {
+        s += &format!(" μ = {rate} |");
+    }
+    s += &format!(" {last} |\n|---|");
+    for _ in drop_rates {
+        s += "---:|";
+    }
+    s + "---|\n"
+}
+
 /// Each training seed's own mean (over its episodes), for the methods with several seeds: the
 /// spread a mean ± CI over three seeds summarises.
 fn per_seed_table(r: &Report, t: &ResultTable) -> String {
     let mut s = String::from(
         "\nPer training seed (each seed's mean over its episodes, in the order of the last \
-         column):\n\n| method |",
+         column):\n\n",
     );
-    for rate in &r.drop_rates {
-        s += &format!(" μ = {rate} |");
-    }
-    s += " training seeds |\n|---|";
-    for _ in &r.drop_rates {
-        s += "---:|";
-    }
-    s += "---|\n";
+    s += &table_header(&r.drop_rates, "training seeds");
     for m in t.methods.iter().filter(|m| m.seeds_done > 1) {
         s += &format!("| {} |", m.method);
         for p in &m.points {
