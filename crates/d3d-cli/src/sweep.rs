@@ -101,6 +101,13 @@
 //! marked `*` in the listing. The eval part is an upper bound (episodes that fall end before
 //! the limit). Total steps come from the run's config.toml, else from the preset.
 //!
+//! The table is one machine on one day; the cells this sweep already ran say how fast this
+//! machine is ([`Calibration`]). From `sweep.jsonl`, each cell that was trained in one go (or
+//! resumed from a logged step) and went on to its evaluation gives a train-phase ratio
+//! measured ÷ table time, each evaluation that ended `done` an eval-phase ratio; an algo
+//! entry's train and eval times are then scaled by the median of its last 3 ratios of that
+//! phase (the listing prints the factors). Entries with none keep the table's time.
+//!
 //! # Results
 //! After the cells (also when all were skipped, and when some failed): `<out>/results.md`, one
 //! table per task and dataset, rows = methods (the label, `LABEL-ESTIMATION` for each of D3D's
@@ -961,25 +968,143 @@ fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
     a.steps.unwrap_or(train) + finetune
 }
 
-/// Estimated seconds left of a cell.
-fn time_estimate(sw: &Sweep, cell: &Cell, st: &Status) -> f64 {
+/// The table's seconds for `steps` training steps of a cell (one child process).
+fn train_secs(sw: &Sweep, cell: &Cell, steps: usize) -> f64 {
+    let a = &sw.algos[cell.algo];
+    PROCESS_SECONDS + steps as f64 / cost(a.algo, a.preset).steps_per_sec
+}
+
+/// The table's seconds for a cell's evaluation (one child process, full-length episodes).
+fn eval_secs(sw: &Sweep, cell: &Cell) -> f64 {
     let a = &sw.algos[cell.algo];
     let c = cost(a.algo, a.preset);
-    let mut secs = 0.0;
+    let decision_ms = c.decision_ms + c.decision_ms_per_episode * sw.episodes as f64;
+    let steps = sw.drop_rates.len() * a.estimation.len() * sw.tasks[cell.task].max_episode_steps;
+    PROCESS_SECONDS + steps as f64 * decision_ms / 1000.0
+}
+
+/// Estimated seconds left of a cell: the table's times, scaled by `cal`'s factors.
+fn time_estimate(sw: &Sweep, cell: &Cell, st: &Status, cal: &Calibration) -> f64 {
     if matches!(st, Status::Done) {
-        return secs;
+        return 0.0;
     }
+    let mut secs = 0.0;
     if cell.trains(sw) {
         let done = match st {
             Status::Partial { step, .. } => step.unwrap_or(0),
             _ => 0,
         };
         let left = target_steps(sw, cell).saturating_sub(done);
-        secs += PROCESS_SECONDS + left as f64 / c.steps_per_sec;
+        secs += train_secs(sw, cell, left) * cal.factor(cell.algo, Phase::Train).unwrap_or(1.0);
     }
-    let decision_ms = c.decision_ms + c.decision_ms_per_episode * sw.episodes as f64;
-    let steps = sw.drop_rates.len() * a.estimation.len() * sw.tasks[cell.task].max_episode_steps;
-    secs + PROCESS_SECONDS + steps as f64 * decision_ms / 1000.0
+    secs + eval_secs(sw, cell) * cal.factor(cell.algo, Phase::Eval).unwrap_or(1.0)
+}
+
+/// How much slower (> 1) or faster than the [`cost`] table this machine ran the sweep's
+/// earlier cells, per algo entry and phase, from `sweep.jsonl` (the module doc, `--dry-run`).
+struct Calibration {
+    /// Per algo entry (`Sweep::algos` index): measured ÷ table seconds of each train phase
+    /// and each evaluation, in the log's order.
+    train: Vec<Vec<f64>>,
+    eval: Vec<Vec<f64>>,
+}
+
+/// How many of the latest ratios a factor is the median of.
+const CALIBRATION_LAST: usize = 3;
+
+impl Calibration {
+    /// Reads `OUT/sweep.jsonl` (none, or lines that do not parse: no ratios from them). A
+    /// phase counts only when both its ends are logged by the same `d3d sweep` process: a
+    /// train phase from its `start` to the cell's eval `start` (a resumed one only with its
+    /// `from_step`), an eval from its `start` to `done`. Cells not in `cells` are skipped.
+    fn read(sw: &Sweep, cells: &[Cell]) -> Calibration {
+        let n = sw.algos.len();
+        let mut cal = Calibration {
+            train: vec![Vec::new(); n],
+            eval: vec![Vec::new(); n],
+        };
+        let Ok(text) = std::fs::read_to_string(sw.out.join("sweep.jsonl")) else {
+            return cal;
+        };
+        // cell index -> (train start time, steps trained from), eval start time
+        let mut train_open: std::collections::HashMap<usize, (f64, usize)> = Default::default();
+        let mut eval_open: std::collections::HashMap<usize, f64> = Default::default();
+        for line in text.lines() {
+            let Ok(e) = serde_json::from_str::<serde_json::Value>(line) else {
+                continue;
+            };
+            let (Some(event), Some(time)) = (e["event"].as_str(), e["time"].as_f64()) else {
+                continue;
+            };
+            if event == "sweep" {
+                train_open.clear();
+                eval_open.clear();
+                continue;
+            }
+            let Some(i) = e["cell"]
+                .as_str()
+                .and_then(|name| cells.iter().position(|c| c.name == name))
+            else {
+                continue;
+            };
+            let cell = &cells[i];
+            match (event, e["phase"].as_str()) {
+                ("start", Some("train")) => {
+                    let from = if e["resume"].as_bool() == Some(true) {
+                        e["from_step"].as_u64().map(|s| s as usize)
+                    } else {
+                        Some(0)
+                    };
+                    match from {
+                        Some(from) => train_open.insert(i, (time, from)),
+                        None => train_open.remove(&i),
+                    };
+                }
+                ("start", Some("eval")) => {
+                    if let Some((t0, from)) = train_open.remove(&i) {
+                        let steps = target_steps(sw, cell).saturating_sub(from);
+                        let table = train_secs(sw, cell, steps);
+                        if steps > 0 && time > t0 {
+                            cal.train[cell.algo].push((time - t0) / table);
+                        }
+                    }
+                    eval_open.insert(i, time);
+                }
+                ("done", _) => {
+                    if let Some(t0) = eval_open.remove(&i) {
+                        if time > t0 {
+                            cal.eval[cell.algo].push((time - t0) / eval_secs(sw, cell));
+                        }
+                    }
+                }
+                ("failed", _) => {
+                    train_open.remove(&i);
+                    eval_open.remove(&i);
+                }
+                _ => {}
+            }
+        }
+        cal
+    }
+
+    /// The median of an algo entry's last [`CALIBRATION_LAST`] ratios of a phase.
+    fn factor(&self, algo: usize, phase: Phase) -> Option<f64> {
+        let all = match phase {
+            Phase::Train => &self.train[algo],
+            Phase::Eval => &self.eval[algo],
+        };
+        let mut last = all[all.len().saturating_sub(CALIBRATION_LAST)..].to_vec();
+        if last.is_empty() {
+            return None;
+        }
+        last.sort_by(f64::total_cmp);
+        let m = last.len() / 2;
+        Some(if last.len() % 2 == 1 {
+            last[m]
+        } else {
+            0.5 * (last[m - 1] + last[m])
+        })
+    }
 }
 
 /// Estimated peak memory of a cell, bytes (the module doc: "Parallel cells and memory").
@@ -1088,6 +1213,7 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
         sw.out.display()
     );
     println!("{:<34} {:>14} {:>9}  cell", "status", "est. time", "memory");
+    let cal = Calibration::read(sw, cells);
     let (mut total, mut longest) = (0.0f64, 0.0f64);
     let mut placeholders: Vec<&str> = Vec::new();
     let (mut n_done, mut n_partial, mut n_todo) = (0, 0, 0);
@@ -1115,9 +1241,11 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
                 "to do".into()
             }
         };
-        let secs = time_estimate(sw, cell, &st);
+        let secs = time_estimate(sw, cell, &st, &cal);
         let c = cost(a.algo, a.preset);
-        let mark = if !c.measured && !matches!(st, Status::Done) {
+        let calibrated = (!cell.trains(sw) || cal.factor(cell.algo, Phase::Train).is_some())
+            && cal.factor(cell.algo, Phase::Eval).is_some();
+        let mark = if !c.measured && !calibrated && !matches!(st, Status::Done) {
             if !placeholders.contains(&a.algo.name()) {
                 placeholders.push(a.algo.name());
             }
@@ -1139,12 +1267,34 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
         );
     }
     let est = (total / jobs as f64).max(longest);
+    let mut factors = Vec::new();
+    for (i, a) in sw.algos.iter().enumerate() {
+        let f = |phase| {
+            cal.factor(i, phase)
+                .map(|f| format!("{} ×{f:.2}", phase.name()))
+        };
+        let both: Vec<String> = [f(Phase::Train), f(Phase::Eval)]
+            .into_iter()
+            .flatten()
+            .collect();
+        if !both.is_empty() {
+            factors.push(format!("{} {}", a.label, both.join(", ")));
+        }
+    }
     println!(
         "{n_done} done, {n_partial} partial, {n_todo} to do; estimated time ≈ {} with {jobs} \
          jobs (speeds measured on one thread of a 2-core VM, sweep.rs `cost`; evaluation \
          assumes full-length episodes, an upper bound)",
         human_secs(est)
     );
+    if !factors.is_empty() {
+        println!(
+            "scaled by this machine's earlier cells in {} (measured ÷ table time, median of \
+             the last {CALIBRATION_LAST}): {}",
+            sw.out.join("sweep.jsonl").display(),
+            factors.join("; ")
+        );
+    }
     if !placeholders.is_empty() {
         println!(
             "* {} speeds are placeholders, not measured: their cells' times are guesses",
@@ -1414,9 +1564,10 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
             pending.push_back(i);
         }
     }
+    let cal = Calibration::read(sw, cells);
     let est: f64 = pending
         .iter()
-        .map(|&i| time_estimate(sw, &cells[i], &status(sw, &cells[i])))
+        .map(|&i| time_estimate(sw, &cells[i], &status(sw, &cells[i]), &cal))
         .sum();
     println!(
         "{} of {} cells to run, {jobs} at once (estimated ≈ {}; `--dry-run` lists them)",
@@ -1554,6 +1705,8 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
             } else {
                 (Phase::Eval, eval_args(sw, cell), false)
             };
+            // the step a resumed run goes on from (for `Calibration`)
+            let from_step = resume.then(|| checkpoint_step(&cell.run_dir()).unwrap_or(0));
             let started = Instant::now();
             match spawn(&exe, &args, &cell.dir.join(format!("{phase}.log"))) {
                 Ok(child) => {
@@ -1561,7 +1714,7 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
                         "start",
                         Some(&cell.name),
                         serde_json::json!({"phase": phase.name(), "pid": child.id(), "resume": resume,
-                            "mem_estimate": need}),
+                            "from_step": from_step, "mem_estimate": need}),
                     )?;
                     running.push(Running {
                         cell: next,
@@ -2019,6 +2172,90 @@ mod tests {
             cmd.get_args().collect::<Vec<_>>(),
             ["eval", "--threads", "1"]
         );
+    }
+
+    /// The estimate's factors come only from phases logged whole by one `d3d sweep` (a new
+    /// `sweep` event drops what was open, a resumed train start counts only with its
+    /// `from_step`), as measured ÷ table time, and scale a cell's estimate by their median.
+    #[test]
+    fn calibration_uses_whole_logged_phases() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let data = dir.path().join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let out = dir.path().join("o");
+        std::fs::create_dir_all(&out).expect("mkdir");
+        let text = format!(
+            "out = \"{o}\"\ndrop_rates = [0, 0.5]\nseeds = [0, 1, 2, 3]\nepisodes = 2\n\
+             [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\nsteps = 300\n\
+             estimation = [\"direct\"]\n",
+            o = out.display(),
+            d = data.display()
+        );
+        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let cells = cells(&sw);
+        let name = |seed: u64| format!("Hopper-v4/a/D3D/seed{seed}");
+        assert_eq!(cells[0].name, name(0));
+        let (train, eval) = (train_secs(&sw, &cells[0], 300), eval_secs(&sw, &cells[0]));
+        let train_200 = train_secs(&sw, &cells[0], 200);
+        let ev = |event: &str, seed: u64, time: f64, extra: serde_json::Value| {
+            let mut v = serde_json::json!({"event": event, "cell": name(seed), "time": time});
+            for (k, x) in extra.as_object().expect("object") {
+                v[k] = x.clone();
+            }
+            v.to_string()
+        };
+        let start_train = |seed, t, resume: bool, from: Option<u64>| {
+            let extra = serde_json::json!({"phase": "train", "resume": resume, "from_step": from});
+            ev("start", seed, t, extra)
+        };
+        let start_eval = |seed, t| ev("start", seed, t, serde_json::json!({"phase": "eval"}));
+        let done = |seed, t| ev("done", seed, t, serde_json::json!({}));
+        let lines = [
+            r#"{"event":"sweep","time":0.0}"#.to_string(),
+            // seed 0: trained in one go at twice the table's time, evaluated at 3×
+            start_train(0, 0.0, false, None),
+            start_eval(0, 2.0 * train),
+            done(0, 2.0 * train + 3.0 * eval),
+            // seed 1: killed while training (a new sweep follows), its eval alone is not a pair
+            start_train(1, 1000.0, false, None),
+            r#"{"event":"sweep","time":2000.0}"#.to_string(),
+            start_eval(1, 9000.0),
+            // seed 2: resumed without a logged step: its train phase is not counted, its eval is
+            start_train(2, 3000.0, true, None),
+            start_eval(2, 3100.0),
+            done(2, 3100.0 + 5.0 * eval),
+            // seed 3: resumed from step 100 (200 steps left), at 1.5×
+            start_train(3, 4000.0, true, Some(100)),
+            start_eval(3, 4000.0 + 1.5 * train_200),
+            "not json".to_string(),
+            ev("start", 9, 5000.0, serde_json::json!({"phase": "train"})),
+        ];
+        std::fs::write(out.join("sweep.jsonl"), lines.join("\n")).expect("write");
+        let cal = Calibration::read(&sw, &cells);
+        let close = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
+        };
+        assert!(close(&cal.train[0], &[2.0, 1.5]), "{:?}", cal.train);
+        assert!(close(&cal.eval[0], &[3.0, 5.0]), "{:?}", cal.eval);
+        let f_train = cal.factor(0, Phase::Train).expect("train factor");
+        let f_eval = cal.factor(0, Phase::Eval).expect("eval factor");
+        assert!((f_train - 1.75).abs() < 1e-9 && (f_eval - 4.0).abs() < 1e-9);
+        let est = time_estimate(&sw, &cells[1], &Status::Todo, &cal);
+        assert!((est - (1.75 * train + 4.0 * eval)).abs() < 1e-6, "{est}");
+        // no log: the table's time
+        std::fs::remove_file(out.join("sweep.jsonl")).expect("rm");
+        let none = Calibration::read(&sw, &cells);
+        assert!(none.factor(0, Phase::Train).is_none());
+        let est = time_estimate(&sw, &cells[1], &Status::Todo, &none);
+        assert!((est - (train + eval)).abs() < 1e-6, "{est}");
+        // the median of the last CALIBRATION_LAST ratios only
+        let many = Calibration {
+            train: vec![vec![100.0, 1.0, 2.0, 3.0]],
+            eval: vec![vec![]],
+        };
+        assert_eq!(many.factor(0, Phase::Train), Some(2.0));
+        assert_eq!(many.factor(0, Phase::Eval), None);
     }
 
     #[test]
