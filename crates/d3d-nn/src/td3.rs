@@ -366,7 +366,6 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 mod tests {
     use super::*;
     use crate::replay::ReplayBuffer;
-    use rand::Rng;
 
     #[test]
     fn soft_update_is_polyak_averaging() {
@@ -383,69 +382,25 @@ mod tests {
         }
     }
 
-    fn weights(td3: &Td3) -> Vec<Vec<f32>> {
-        let mut out = Vec::new();
-        for vs in [&td3.actor_vs, &td3.critic_vs, &td3.critic_target_vs] {
-            let mut vars: Vec<_> = vs.variables().into_iter().collect();
-            vars.sort_by(|a, b| a.0.cmp(&b.0));
-            for (_, t) in vars {
-                out.push(Vec::try_from(t.flatten(0, -1)).expect("f32"));
-            }
-        }
-        out
-    }
-
-    /// A learner rebuilt from saved nets and optimizer state takes exactly the updates the
-    /// original takes; without the optimizer state (moments from zero) it does not.
+    /// A file without the critic's moments is refused by name (exact continuation after
+    /// `save_optim` / `load_optim` is `tests/td3_resume.rs`, in a process of its own).
     #[test]
-    fn restored_learner_continues_exactly() {
-        let mut rng = rng(1);
-        let mut buf = ReplayBuffer::new(3, 2, 1000);
-        for _ in 0..500 {
-            let o: Vec<f64> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let a: Vec<f32> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
-            buf.push(&o, &a, rng.random_range(-1.0..1.0), &o, false, false);
-        }
+    fn optimizer_file_without_critic_moments_is_refused() {
         let cfg = Td3Config {
             hidden: vec![16, 16],
             batch_size: 32,
             ..Td3Config::default()
         };
-        let batches: Vec<_> = (0..12)
-            .map(|_| buf.sample(32, &mut rng).expect("batch"))
-            .collect();
         let make = |seed| Td3::new(cfg.clone(), 3, &[-1.0; 2], &[1.0; 2], seed, Device::Cpu);
-        let mut a = make(0).expect("td3");
-        for b in &batches[..7] {
-            a.update(b).expect("update");
-        }
+        let a = make(0).expect("td3");
         let dir = tempfile::tempdir().expect("tmp");
-        let (nets, optim) = (
-            dir.path().join("nets.safetensors"),
-            dir.path().join("optim.safetensors"),
-        );
+        let nets = dir.path().join("nets.safetensors");
         a.save(&nets).expect("save");
-        a.save_optim(&optim).expect("save optim");
-        let updates = a.updates;
-        let restore = |with_optim: bool| {
+        let restore = || {
             let mut b = make(9).expect("td3");
             b.load(&nets).expect("load");
-            b.updates = updates;
-            if with_optim {
-                b.load_optim(&optim).expect("load optim");
-            }
             b
         };
-        let (mut exact, mut fresh) = (restore(true), restore(false));
-        // the same target-smoothing noise for all three (libtorch's generator)
-        for (i, b) in batches[7..].iter().enumerate() {
-            for learner in [&mut a, &mut exact, &mut fresh] {
-                tch::manual_seed(100 + i as i64);
-                learner.update(b).expect("update");
-            }
-        }
-        assert!(weights(&exact) == weights(&a), "restored learner diverged");
-        assert!(weights(&fresh) != weights(&a), "moments made no difference");
         // a file without the critic's moments is refused by name
         let broken = dir.path().join("broken.safetensors");
         let actor_only: Vec<_> = a
@@ -455,7 +410,7 @@ mod tests {
             .map(|(k, t)| (format!("actor.{k}"), t))
             .collect();
         checkpoint::write_tensors(&broken, &actor_only).expect("write");
-        let err = restore(false)
+        let err = restore()
             .load_optim(&broken)
             .expect_err("refused")
             .to_string();
