@@ -1,7 +1,12 @@
 //! Diagnostic: how well a trained D3D run's plans track the dataset. For random windows with a
 //! full history of C real states, plans from the history and prints, per plan position after
 //! the history, the mean absolute error (raw units) of the plan against the dataset's states,
-//! beside that of holding the last history state.
+//! beside that of holding the last history state. Then, in the model's normalized space (where
+//! the diffusion model and f_φ work), the worst dimensions of the first planned state against
+//! holding, and the action error against the dataset's a_t of f_φ(s_t, s_{t+1}) with the true
+//! and with the planned s_{t+1}: a plan worse than holding, or f_φ good on true pairs but not on
+//! planned ones, is a model that cannot control (e.g. the `cdf` normalizer on a dimension whose
+//! values sit in a tiny range, docs/results.md "Walker2d-v4 — expert").
 //!
 //!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER [GUIDANCE_W]]]
 use d3d_core::planning::Planner;
@@ -28,6 +33,7 @@ fn main() -> anyhow::Result<()> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut hists = Vec::new();
     let mut truth = Vec::new();
+    let mut act_rows = Vec::new();
     while hists.len() < n {
         let w = rng.random_range(0..seq.windows.len());
         let (k, o) = seq.windows[w];
@@ -44,6 +50,7 @@ fn main() -> anyhow::Result<()> {
                     .collect()
             })
             .collect();
+        act_rows.push(rows[c - 1]);
         hists.push(states[..c].to_vec());
         truth.push(states);
     }
@@ -86,5 +93,71 @@ fn main() -> anyhow::Result<()> {
             e_lag / z
         );
     }
+    normalized_report(&p, &plans, &truth, &act_rows, &ds, c)
+}
+
+/// Squared errors in the model's normalized space: the first planned state per dimension (the
+/// five worst, against holding s_t), and f_φ's actions against the dataset's.
+fn normalized_report(
+    p: &DiffusionPlanner,
+    plans: &[Vec<Vec<f64>>],
+    truth: &[Vec<Vec<f64>>],
+    act_rows: &[usize],
+    ds: &d3d_core::Dataset,
+    c: usize,
+) -> anyhow::Result<()> {
+    let norm = &p.model.meta.normalizer;
+    let (d, a) = (ds.obs_dim, ds.act_dim);
+    let n = plans.len();
+    let tensor = |rows: Vec<&Vec<f64>>| {
+        let flat: Vec<f32> = rows
+            .iter()
+            .flat_map(|s| {
+                s.iter()
+                    .enumerate()
+                    .map(|(j, x)| norm.normalize_one(j, *x) as f32)
+            })
+            .collect();
+        tch::Tensor::from_slice(&flat).reshape([n as i64, d as i64])
+    };
+    let s_t = tensor(truth.iter().map(|t| &t[c - 1]).collect());
+    let s_next = tensor(truth.iter().map(|t| &t[c]).collect());
+    let planned = tensor(plans.iter().map(|pl| &pl[c]).collect());
+    let per_dim = |x: &tch::Tensor| -> anyhow::Result<Vec<f64>> {
+        let v = (x - &s_next).square().mean_dim(0, false, tch::Kind::Double);
+        Ok(Vec::try_from(v)?)
+    };
+    let (e_plan, e_hold) = (per_dim(&planned)?, per_dim(&s_t)?);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    println!(
+        "normalized first planned state: MSE plan {:.4}, hold {:.4}",
+        mean(&e_plan),
+        mean(&e_hold)
+    );
+    let mut worst: Vec<usize> = (0..d).collect();
+    worst.sort_by(|i, j| e_plan[*j].total_cmp(&e_plan[*i]));
+    let worst: Vec<String> = worst[..5.min(d)]
+        .iter()
+        .map(|&j| format!("{j}: {:.4} (hold {:.4})", e_plan[j], e_hold[j]))
+        .collect();
+    println!("  worst dims (plan MSE): {}", worst.join(", "));
+    let actions: Vec<f32> = act_rows
+        .iter()
+        .flat_map(|r| ds.actions[r * a..(r + 1) * a].iter().copied())
+        .collect();
+    let actions = tch::Tensor::from_slice(&actions).reshape([n as i64, a as i64]);
+    let mse = |x: &tch::Tensor| {
+        (x - &actions)
+            .square()
+            .mean(tch::Kind::Double)
+            .double_value(&[])
+    };
+    println!(
+        "action MSE against the dataset's a_t: f(s_t, true s_t+1) {:.4}, f(s_t, planned s_t+1) \
+         {:.4}, a = 0 {:.4}",
+        mse(&p.model.inverse_normalized(&s_t, &s_next)),
+        mse(&p.model.inverse_normalized(&s_t, &planned)),
+        mse(&actions.zeros_like())
+    );
     Ok(())
 }

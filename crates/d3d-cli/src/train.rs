@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use d3d_core::dataset::Dataset;
+use d3d_core::sequence::{narrow_dims, NormalizerKind};
 use d3d_core::EnvSpec;
 use d3d_mujoco::EnvOptions;
 use d3d_nn::bc::{train_bc, BcConfig};
@@ -291,6 +292,9 @@ fn train_bar(name: &str, len: usize) -> Result<ProgressBar> {
 
 fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
     let cfg: D3dConfig = resolve_config(a, spec, |p| p.config(&spec.id))?;
+    if cfg.normalizer == NormalizerKind::Cdf {
+        warn_narrow_dims(&a.dataset, ds);
+    }
     let bar = train_bar("D3D", cfg.train_steps)?;
     let model = train_d3d(&cfg, ds, &a.out, a.resume, device, &mut |p| {
         bar.set_position(p.step as u64);
@@ -312,6 +316,27 @@ fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resu
         a.out.display()
     );
     Ok(())
+}
+
+/// Dimensions the `cdf` normalizer stretches from a tiny range over most of [−1, 1]
+/// ([`narrow_dims`]: central 90% within 5% of the range) get a warning naming them.
+fn warn_narrow_dims(path: &Path, ds: &Dataset) {
+    let narrow = narrow_dims(&ds.observations, ds.obs_dim, 0.05);
+    if narrow.is_empty() {
+        return;
+    }
+    let dims: Vec<String> = narrow
+        .iter()
+        .map(|(j, share)| format!("{j} ({:.1}%)", 100.0 * share))
+        .collect();
+    eprintln!(
+        "warning: --dataset {}: 90% of the values of dims {} lie in under 5% of their range; the \
+         `cdf` normalizer stretches them (and their jitter) over most of [-1, 1], which made our \
+         Walker2d expert model plan worse than holding the state; `normalizer = \"limits\"` in a \
+         --config keeps them narrow (docs/d3d.md)",
+        path.display(),
+        dims.join(", ")
+    );
 }
 
 fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {

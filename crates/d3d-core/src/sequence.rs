@@ -3,7 +3,8 @@
 //! its return-to-go R(τ) — the discounted (γ) reward sum from the window start to the episode
 //! end, with a penalty added to the last reward of an episode that terminated early — scaled
 //! into [0, 1) by the dataset's largest return-to-go, plus the per-dimension state normalizer
-//! (DD's empirical-CDF normalizer to [−1, 1], or a Gaussian one).
+//! (DD's empirical-CDF normalizer to [−1, 1], Diffuser's min–max `LimitsNormalizer`, or a
+//! Gaussian one).
 //!
 //! Windows that run past an episode's end repeat its last state (DD pads with zeros in its
 //! replay buffer; a repeated state is what a stopped system shows, and keeps the windows inside
@@ -19,6 +20,11 @@ pub enum NormalizerKind {
     Cdf,
     /// Per-dimension (x − mean) / std (Diffuser's `GaussianNormalizer`).
     Gaussian,
+    /// Per-dimension min–max to [−1, 1] (Diffuser's `LimitsNormalizer`): keeps distances in
+    /// proportion, so a dimension whose values sit in a tiny range (a joint at its limit) stays
+    /// near-constant instead of being stretched over [−1, 1] with its jitter, as the CDF does
+    /// (docs/results.md, "Walker2d-v4 — expert").
+    Limits,
 }
 
 /// A fitted per-dimension normalizer.
@@ -33,6 +39,11 @@ pub enum Normalizer {
     Gaussian {
         mean: Vec<f64>,
         std: Vec<f64>,
+    },
+    /// Per dimension: the data's minimum and maximum (a constant dimension gets x ± 1).
+    Limits {
+        min: Vec<f64>,
+        max: Vec<f64>,
     },
 }
 
@@ -57,6 +68,22 @@ impl Normalizer {
                     std.push(v.sqrt().max(1e-6));
                 }
                 Self::Gaussian { mean, std }
+            }
+            NormalizerKind::Limits => {
+                let (mut min, mut max) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
+                for j in 0..dim {
+                    let c = column(j);
+                    let lo = c.iter().copied().fold(f64::INFINITY, f64::min);
+                    let hi = c.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let (lo, hi) = match (lo.is_finite(), hi > lo) {
+                        (true, true) => (lo, hi),
+                        (true, false) => (lo - 1.0, lo + 1.0),
+                        (false, _) => (-1.0, 1.0),
+                    };
+                    min.push(lo);
+                    max.push(hi);
+                }
+                Self::Limits { min, max }
             }
             NormalizerKind::Cdf => {
                 let (mut xs, mut ys) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
@@ -104,6 +131,7 @@ impl Normalizer {
         match self {
             Self::Cdf { xs, .. } => xs.len(),
             Self::Gaussian { mean, .. } => mean.len(),
+            Self::Limits { min, .. } => min.len(),
         }
     }
 
@@ -111,6 +139,7 @@ impl Normalizer {
     pub fn normalize_one(&self, j: usize, x: f64) -> f64 {
         match self {
             Self::Gaussian { mean, std } => (x - mean[j]) / std[j],
+            Self::Limits { min, max } => 2.0 * (x - min[j]) / (max[j] - min[j]) - 1.0,
             Self::Cdf { xs, ys } => 2.0 * interp(x, &xs[j], &ys[j]) - 1.0,
         }
     }
@@ -119,6 +148,7 @@ impl Normalizer {
     pub fn unnormalize_one(&self, j: usize, y: f64) -> f64 {
         match self {
             Self::Gaussian { mean, std } => y * std[j] + mean[j],
+            Self::Limits { min, max } => (y + 1.0) / 2.0 * (max[j] - min[j]) + min[j],
             Self::Cdf { xs, ys } => interp((y.clamp(-1.0, 1.0) + 1.0) / 2.0, &ys[j], &xs[j]),
         }
     }
@@ -178,6 +208,29 @@ impl Default for ReturnConfig {
             termination_penalty: -100.0,
         }
     }
+}
+
+/// Dimensions whose central 90% of values (5th to 95th percentile) spans less than
+/// `max_share` of their full range, with that share: the `cdf` normalizer spreads those 90%
+/// over 90% of [−1, 1], so a dimension that sits in a tiny range with rare excursions (a joint
+/// at its limit) becomes its own jitter, magnified. On our Walker2d expert data dims 3, 6 and
+/// 12 (knee angles and a knee velocity) have shares 0.005, 0.013 and 0.024 and its `cdf` model
+/// plans worse than holding the state (docs/results.md); Hopper's lowest share is 0.33.
+pub fn narrow_dims(data: &[f32], dim: usize, max_share: f64) -> Vec<(usize, f64)> {
+    let n = data.len().checked_div(dim).unwrap_or(0);
+    if n < 2 {
+        return Vec::new();
+    }
+    (0..dim)
+        .filter_map(|j| {
+            let mut c: Vec<f32> = (0..n).map(|i| data[i * dim + j]).collect();
+            c.sort_by(f32::total_cmp);
+            let q = |p: f64| f64::from(c[((n - 1) as f64 * p).round() as usize]);
+            let range = q(1.0) - q(0.0);
+            let share = (q(0.95) - q(0.05)) / range;
+            (range > 0.0 && share < max_share).then_some((j, share))
+        })
+        .collect()
 }
 
 /// The episodes of a dataset cut into training windows, with returns-to-go.
@@ -312,5 +365,59 @@ mod tests {
         assert!((n.unnormalize_one(1, 0.0) - 3.0).abs() < 1e-12);
         let g = Normalizer::fit(NormalizerKind::Gaussian, &data, 2);
         assert!((g.unnormalize(&g.normalize(&[7.0, 3.0]))[0] - 7.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn narrow_dims_finds_a_dimension_stuck_in_a_tiny_range() {
+        // dim 0 uniform, dim 1 in [0, 0.01] but for 20 far values, dim 2 constant
+        let data: Vec<f32> = (0..1000)
+            .flat_map(|i| {
+                let stuck = if i % 50 == 0 {
+                    -2.0
+                } else {
+                    0.01 * (i % 7) as f32 / 6.0
+                };
+                [i as f32, stuck, 1.0]
+            })
+            .collect();
+        let narrow = narrow_dims(&data, 3, 0.05);
+        assert_eq!(narrow.len(), 1, "{narrow:?}");
+        assert_eq!(narrow[0].0, 1);
+        assert!((narrow[0].1 - 0.01 / 2.01).abs() < 1e-3, "{narrow:?}");
+        assert!(narrow_dims(&data, 3, 0.001).is_empty());
+    }
+
+    #[test]
+    fn limits_normalizer_maps_min_max_to_unit_range_in_proportion() {
+        // one value far out and the rest in a tiny range (a joint at its limit): the CDF
+        // spreads the tiny range over most of [−1, 1], min–max keeps it tiny
+        let data: Vec<f32> = (0..1000)
+            .flat_map(|i| {
+                [
+                    if i == 0 {
+                        -2.0
+                    } else {
+                        0.01 * (i % 10) as f32 / 9.0
+                    },
+                    5.0,
+                ]
+            })
+            .collect();
+        let l = Normalizer::fit(NormalizerKind::Limits, &data, 2);
+        assert!((l.normalize_one(0, -2.0) + 1.0).abs() < 1e-12);
+        assert!((l.normalize_one(0, 0.01) - 1.0).abs() < 1e-6);
+        let spread = |n: &Normalizer| n.normalize_one(0, 0.01) - n.normalize_one(0, 0.0);
+        assert!(spread(&l) < 0.02, "{}", spread(&l));
+        let cdf = Normalizer::fit(NormalizerKind::Cdf, &data, 2);
+        assert!(spread(&cdf) > 1.5, "{}", spread(&cdf));
+        for x in [-2.0, -0.7, 0.004, 0.01] {
+            assert!(
+                (l.unnormalize_one(0, l.normalize_one(0, x)) - x).abs() < 1e-9,
+                "{x}"
+            );
+        }
+        // constant dimension → 0, and back
+        assert!(l.normalize_one(1, 5.0).abs() < 1e-12);
+        assert!((l.unnormalize_one(1, 0.0) - 5.0).abs() < 1e-12);
     }
 }

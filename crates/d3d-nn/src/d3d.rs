@@ -74,7 +74,8 @@ pub struct D3dConfig {
     pub invdyn: InvDynConfig,
     /// Sampling at evaluation: guidance ω, temperature α, DDPM or DDIM.
     pub sampler: SamplerConfig,
-    /// State normalizer (DD: empirical CDF to [−1, 1]).
+    /// State normalizer (DD: empirical CDF to [−1, 1]; `limits`: min–max, for data with
+    /// dimensions stuck in a tiny range, see [`d3d_core::sequence::narrow_dims`]).
     pub normalizer: NormalizerKind,
     /// Return-to-go discount and termination penalty (DD: γ 0.99, −100).
     pub returns: ReturnConfig,
