@@ -9,6 +9,9 @@
 //! values sit in a tiny range, docs/results.md "Walker2d-v4 — expert").
 //!
 //!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER [GUIDANCE_W]]]
+//!
+//! `PLAN_CHECK_TRUE_DIMS=13,16` adds f_φ's action error with those dimensions of the planned
+//! s_{t+1} replaced by the true ones (which dimensions' errors cost the actions).
 use d3d_core::planning::Planner;
 use d3d_core::sequence::SequenceData;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
@@ -159,5 +162,17 @@ fn normalized_report(
         mse(&p.model.inverse_normalized(&s_t, &planned)),
         mse(&actions.zeros_like())
     );
+    // which dimensions' plan errors cost the actions: the plan with these taken from the truth
+    if let Ok(dims) = std::env::var("PLAN_CHECK_TRUE_DIMS") {
+        let mixed = planned.copy();
+        for j in dims.split(',').filter(|j| !j.is_empty()) {
+            let j: i64 = j.trim().parse()?;
+            mixed.select(1, j).copy_(&s_next.select(1, j));
+        }
+        println!(
+            "  f(s_t, planned s_t+1 with dims {dims} true) {:.4}",
+            mse(&p.model.inverse_normalized(&s_t, &mixed))
+        );
+    }
     Ok(())
 }
