@@ -11,7 +11,8 @@
 //!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER [GUIDANCE_W]]]
 //!
 //! `PLAN_CHECK_TRUE_DIMS=13,16` adds f_φ's action error with those dimensions of the planned
-//! s_{t+1} replaced by the true ones (which dimensions' errors cost the actions).
+//! s_{t+1} replaced by the true ones (which dimensions' errors cost the actions);
+//! `PLAN_CHECK_SHOW_DIM=12` prints dimension 12's planned and true s_{t+1} of the first windows.
 use d3d_core::planning::Planner;
 use d3d_core::sequence::SequenceData;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
@@ -78,6 +79,19 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     println!("first planned state, per dim (plan, hold): {per_dim:.3?}");
+    if let Ok(j) = std::env::var("PLAN_CHECK_SHOW_DIM") {
+        let j: usize = j.parse()?;
+        let show: Vec<String> = plans
+            .iter()
+            .zip(&truth)
+            .take(12)
+            .map(|(pl, tr)| format!("{:.2}/{:.2}", pl[c0][j], tr[c0][j]))
+            .collect();
+        println!(
+            "dim {j}, planned/true s_t+1 of the first windows: {}",
+            show.join(" ")
+        );
+    }
     println!("pos  plan_mae  hold_mae  plan_vs_previous_true");
     for k in c..h {
         let (mut e_plan, mut e_hold, mut e_lag) = (0.0, 0.0, 0.0);
