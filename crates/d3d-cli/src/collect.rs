@@ -15,7 +15,7 @@
 //! transitions on one thread in 19.7 and 22.3 s pinned against 19.6 and 20.6 s.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
@@ -205,6 +205,22 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         .install(|| collect(args))
 }
 
+/// `--out` is checked before minutes of rollouts, not when they are written: a folder in the
+/// way or one that cannot be made (or written to) is an error now; a missing folder is made.
+fn check_out(out: &Path) -> Result<()> {
+    let flag = || format!("--out {}", out.display());
+    anyhow::ensure!(!out.is_dir(), "{}: is a folder, not a file path", flag());
+    let dir = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("{}: cannot create the folder {}", flag(), dir.display()))?;
+    d3d_core::fsx::temp_in(dir, ".d3d-collect.", ".probe")
+        .with_context(|| format!("{}: cannot write in {}", flag(), dir.display()))?;
+    Ok(())
+}
+
 fn collect(args: &CollectArgs) -> Result<()> {
     anyhow::ensure!(args.transitions > 0, "--transitions: must be at least 1");
     anyhow::ensure!(
@@ -212,6 +228,7 @@ fn collect(args: &CollectArgs) -> Result<()> {
         "--noise: must be a number >= 0, got {}",
         args.noise
     );
+    check_out(&args.out)?;
     let opts = EnvOptions {
         use_contact_forces: args.use_contact_forces,
     };

@@ -237,6 +237,37 @@ fn a_level_the_env_does_not_ship_is_rejected() {
     assert!(!out.exists(), "no file written");
 }
 
+/// `collect --out` is checked before the rollouts: a folder in the way, or a parent that is a
+/// file, is a one-line error naming --out (with 10M transitions to collect, a late check would
+/// only fail after the rollouts); a missing folder is made (collect_cli writes into one).
+#[test]
+fn collect_out_that_cannot_be_written_is_rejected_first() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let file = dir.path().join("file");
+    std::fs::write(&file, b"").expect("write");
+    let collect = |out: &Path| {
+        d3d(&[
+            "collect",
+            "--env",
+            "Hopper-v4",
+            "--transitions",
+            "10000000",
+            "--out",
+            out.to_str().expect("utf-8"),
+        ])
+    };
+    assert_bad_input(&collect(dir.path()), &["--out", "is a folder"]);
+    assert_bad_input(
+        &collect(&file.join("x.hdf5")),
+        &["--out", "cannot create the folder"],
+    );
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name())
+        .collect();
+    assert_eq!(names, ["file"], "no probe or temporary file left");
+}
+
 /// A CUDA device that is not there is a one-line error naming --device, not a libtorch panic
 /// (cuda:99: no machine has it; on a CPU-only build every cuda device is refused).
 #[test]

@@ -40,7 +40,8 @@ fn collect_is_reproducible_and_complete() {
     let (a, b, c, m) = (
         dir.path().join("a.hdf5"),
         dir.path().join("b.hdf5"),
-        dir.path().join("c.hdf5"),
+        // a folder that does not exist yet is made
+        dir.path().join("new").join("c.hdf5"),
         dir.path().join("m.hdf5"),
     );
     collect(&a, &["--policy", "random", "--seed", "5", "--noise", "0.1"]);

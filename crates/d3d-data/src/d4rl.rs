@@ -131,6 +131,13 @@ pub fn write_d4rl(path: impl AsRef<Path>, dataset: &Dataset) -> Result<(), DataE
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
+    // a missing folder is made, as write_atomic does for every other result
+    std::fs::create_dir_all(dir).map_err(|e| {
+        fail(DataErrorKind::Io(format!(
+            "cannot create the folder {}: {e}",
+            dir.display()
+        )))
+    })?;
     let prefix = format!(".{}.", name.to_string_lossy());
     // the dataset gets the mode of any new file (umask), not a temp file's 0600
     let tmp = d3d_core::fsx::temp_in(dir, &prefix, ".tmp")

@@ -55,6 +55,15 @@ fn without_optional_parts() {
 }
 
 #[test]
+fn a_missing_folder_is_made() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("data").join("sub").join("new.hdf5");
+    let d = common::sample_dataset();
+    write_d4rl(&path, &d).unwrap();
+    assert_eq!(read_d4rl(&path).unwrap(), d);
+}
+
+#[test]
 fn a_failed_write_leaves_the_old_file_and_no_temporary() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("keep.hdf5");
@@ -93,13 +102,14 @@ fn a_failed_write_leaves_the_old_file_and_no_temporary() {
     write_d4rl(&path, &other).unwrap();
     assert_eq!(read_d4rl(&path).unwrap().rewards[0], 42.0);
 
-    let missing_dir = dir.path().join("no/such/dir/x.hdf5");
-    let e = write_d4rl(&missing_dir, &good).unwrap_err();
+    // a folder that cannot be made (a file is in the way) is an error naming the path
+    let under_file = path.join("x.hdf5");
+    let e = write_d4rl(&under_file, &good).unwrap_err();
     assert!(
-        e.to_string()
-            .starts_with(&missing_dir.display().to_string()),
+        e.to_string().starts_with(&under_file.display().to_string()),
         "{e}"
     );
+    assert!(e.to_string().contains("cannot create the folder"), "{e}");
     assert!(!e.to_string().contains('\n'));
 }
 

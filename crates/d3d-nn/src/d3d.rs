@@ -30,7 +30,8 @@ use crate::adam::Adam;
 use crate::checkpoint;
 use crate::diffusion::Temperature;
 use crate::diffusion::{
-    BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, WarmStart, WarmStartConfig,
+    BetaSchedule, Guidance, Inpaint, Prediction, SampleOpts, Sampler, SamplerConfig, WarmStart,
+    WarmStartConfig,
 };
 use crate::inverse::{InvDynConfig, InverseDynamics};
 use crate::td3::soft_update;
@@ -68,6 +69,10 @@ pub struct D3dConfig {
     pub history: usize,
     /// Diffusion steps K (Table II: 200).
     pub diffusion_steps: usize,
+    /// What the U-Net predicts: `epsilon` (DD, the default; a config without the key is one)
+    /// or `x0` (Diffuser's locomotion setting), see [`crate::diffusion`]'s header.
+    #[serde(default)]
+    pub prediction: Prediction,
     /// The noise model ε_θ.
     pub unet: UnetConfig,
     /// The inverse dynamics f_φ.
@@ -129,6 +134,7 @@ impl Preset {
             horizon: 100,
             history: 20,
             diffusion_steps: 200,
+            prediction: Prediction::Epsilon,
             unet: UnetConfig::default(),
             invdyn: InvDynConfig::default(),
             sampler: SamplerConfig::default(),
@@ -506,7 +512,7 @@ impl D3dModel {
             let r = &b.returns;
             let model = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(r), false, true);
             self.schedule
-                .p_losses(&model, &b.states, &t, Some(&inpaint))
+                .p_losses(&model, self.cfg.prediction, &b.states, &t, Some(&inpaint))
         };
         let inverse = self.inv.loss(&b.s, &b.s_next, &b.a);
         let loss = (&diffusion + &inverse) * 0.5;
@@ -565,6 +571,7 @@ impl D3dModel {
             inpaint: Some(&inpaint),
             warm_start,
             seed,
+            prediction: self.cfg.prediction,
             ..SampleOpts::new([n, h, obs])
         };
         tch::no_grad(|| match sampler.guidance {

@@ -11,14 +11,21 @@
 //! - DDPM ancestral steps or DDIM (Song et al. 2021) on a strided subsequence;
 //! - warm starts from the previous plan noised to step k₀ (DD App. E).
 //!
+//! The denoiser predicts ε (DD: `predict_epsilon = True`, the default) or x_0 itself
+//! ([`Prediction::X0`]; Diffuser's locomotion config, `predict_epsilon = False`): its L2 target
+//! is then x_0 and the sampler uses its output as x̂_0 directly. With ε, x̂_0 = x_k/√ᾱ_k −
+//! √(1/ᾱ_k − 1) ε̂ multiplies the error of ε̂ by up to 1/√ᾱ_k (4·10³ at the top step of K = 100),
+//! so a dimension the model cannot predict lands at the [−1, 1] clip with a random sign; an x_0
+//! model's L2 optimum for it is its conditional mean (docs/results.md, Walker2d).
+//!
 //! Time indices are 0-based like DD's code: index k ∈ [0, K) is the paper's step k + 1.
 
 use tch::{Device, Kind, Tensor};
 
 use crate::NnError;
 
-/// The noise model as the sampler and the loss call it: (x: [n, H, obs], t: [n] int64) -> ε̂:
-/// [n, H, obs]. Under [`Guidance::Cfg`] the sampler passes n = 2B rows, the conditional pass
+/// The denoiser as the sampler and the loss call it: (x: [n, H, obs], t: [n] int64) -> ε̂ (or
+/// x̂_0 under [`Prediction::X0`]): [n, H, obs]. Under [`Guidance::Cfg`] the sampler passes n = 2B rows, the conditional pass
 /// first (rows 0..B) and the unconditional second (rows B..2B) — one U-Net call per step
 /// ([`crate::unet::TemporalUnet::guided_eps`] builds it).
 pub type EpsFn<'a> = dyn Fn(&Tensor, &Tensor) -> Tensor + 'a;
@@ -186,11 +193,13 @@ impl BetaSchedule {
     /// the conditioned states overwritten by `inpaint`, and mean((ε_θ(x_k, k) − ε)² · w) over all
     /// B·H·obs entries with w = 0 at the conditioned states and 1 elsewhere (DD's loss weights with
     /// row 0 zeroed, `WeightedStateL2`). The noise is drawn here. The return condition and its
-    /// dropout live in `model` (e.g. `unet.forward(x, t, Some(r), false, true)`).
+    /// dropout live in `model` (e.g. `unet.forward(x, t, Some(r), false, true)`). Under
+    /// [`Prediction::X0`] the target is x_0 instead of ε (Diffuser's `predict_epsilon = False`).
     /// x0: [B, H, obs], t: [B] int64 -> scalar
     pub fn p_losses(
         &self,
         model: &EpsFn,
+        prediction: Prediction,
         x0: &Tensor,
         t: &Tensor,
         inpaint: Option<&Inpaint>,
@@ -200,7 +209,11 @@ impl BetaSchedule {
         if let Some(c) = inpaint {
             x_t = c.apply(&x_t);
         }
-        let err = (model(&x_t, t) - noise).square();
+        let target = match prediction {
+            Prediction::Epsilon => noise,
+            Prediction::X0 => x0.shallow_clone(),
+        };
+        let err = (model(&x_t, t) - target).square();
         match inpaint {
             Some(c) => (err * c.loss_weight()).mean(Kind::Float),
             None => err.mean(Kind::Float),
@@ -266,8 +279,11 @@ impl BetaSchedule {
         let seq = cfg.sampler.timesteps(top);
         for (i, &k) in seq.iter().enumerate() {
             let t = t_full(k);
-            let eps = self.guided(model, &cfg.guidance, &x, &t)?;
-            let mut x0 = self.predict_start_from_noise(&x, &t, &eps);
+            let out = self.guided(model, &cfg.guidance, &x, &t)?;
+            let mut x0 = match opts.prediction {
+                Prediction::Epsilon => self.predict_start_from_noise(&x, &t, &out),
+                Prediction::X0 => out,
+            };
             if cfg.clip_denoised {
                 x0 = x0.clamp(-1.0, 1.0);
             }
@@ -305,7 +321,9 @@ impl BetaSchedule {
         Ok(x)
     }
 
-    /// ε̂ at one step: one model call, on [2B] rows under guidance.
+    /// ε̂ (or x̂_0) at one step: one model call, on [2B] rows under guidance. For an x_0 model the
+    /// same combination x̂_∅ + w(x̂_R − x̂_∅) is ε-guidance exactly: at a given x_k, x̂_0 is affine
+    /// in ε̂ with the same coefficients for both passes.
     fn guided(
         &self,
         model: &EpsFn,
@@ -346,6 +364,17 @@ impl BetaSchedule {
 /// table: [K], t: [B] int64 -> [B, 1, 1]
 fn extract(table: &Tensor, t: &Tensor) -> Tensor {
     table.index_select(0, t).reshape([-1, 1, 1])
+}
+
+/// What the denoiser outputs (and so what its loss targets).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The noise ε (DD: `predict_epsilon = True`; DDPM, Ho et al. 2020).
+    #[default]
+    Epsilon,
+    /// The clean sequence x_0 (Diffuser's locomotion config, `predict_epsilon = False`).
+    X0,
 }
 
 /// How ε̂ is formed at each step.
@@ -567,6 +596,8 @@ pub struct SampleOpts<'a> {
     pub warm_start: Option<WarmStart<'a>>,
     /// Seeds libtorch's global generator (`tch::manual_seed`) before the first draw.
     pub seed: Option<i64>,
+    /// What `model` returns (ε̂ by default).
+    pub prediction: Prediction,
 }
 
 impl<'a> SampleOpts<'a> {
@@ -576,6 +607,7 @@ impl<'a> SampleOpts<'a> {
             inpaint: None,
             warm_start: None,
             seed: None,
+            prediction: Prediction::Epsilon,
         }
     }
 }

@@ -1,6 +1,6 @@
 //! The D3D model (d3d-nn `d3d`, `d3d_train`) on problems with known answers:
 //! - a tiny model overfits one fixed smooth 3-D trajectory, and the sampler (DDPM and DDIM)
-//!   conditioned on its first state reproduces it;
+//!   conditioned on its first state reproduces it, as an ε model and as an x_0 model;
 //! - the inverse dynamics recovers the actions of a linear system s' = A s + B a;
 //! - config errors, save/load, the planner's contract (history kept exactly), and a resumed
 //!   training run equal to the uninterrupted one;
@@ -16,7 +16,7 @@ use d3d_nn::d3d::{
     D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch, TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
-use d3d_nn::diffusion::{Sampler, WarmStartConfig};
+use d3d_nn::diffusion::{Prediction, Sampler, WarmStartConfig};
 use d3d_nn::unet::UnetConfig;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
@@ -89,8 +89,15 @@ fn linear_dataset(episodes: usize, seed: u64) -> (Dataset, [[f32; 3]; 3], [[f32;
 #[test]
 fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
     let _g = setup();
+    for prediction in [Prediction::Epsilon, Prediction::X0] {
+        overfit_one_trajectory(prediction);
+    }
+}
+
+fn overfit_one_trajectory(prediction: Prediction) {
     let h = 8i64;
     let mut cfg = tiny("Toy-v0");
+    cfg.prediction = prediction;
     cfg.unet = UnetConfig {
         dim: 16,
         dim_mults: vec![1, 2],
@@ -128,7 +135,7 @@ fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
     for _ in 0..1500 {
         last = model.train_step(&batch).expect("step").diffusion;
     }
-    assert!(last < 0.05, "diffusion loss {last}");
+    assert!(last < 0.05, "{prediction:?}: diffusion loss {last}");
     let hist = x.narrow(1, 0, cfg.history as i64);
     let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
     let returns = Tensor::full([4, 1], 0.5, (Kind::Float, Device::Cpu));
@@ -144,9 +151,9 @@ fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
             .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, None, Some(1))
             .expect("sample");
         let err = (got - x.repeat([4, 1, 1])).abs().max().double_value(&[]);
-        eprintln!("{sampler:?}: max error {err:.4}");
+        eprintln!("{prediction:?} {sampler:?}: max error {err:.4}");
         // tolerance: 0.1 on a trajectory of amplitude 0.8 (DDPM keeps α-scaled noise)
-        assert!(err < 0.1, "{sampler:?}: max error {err}");
+        assert!(err < 0.1, "{prediction:?} {sampler:?}: max error {err}");
     }
 }
 
@@ -193,6 +200,30 @@ fn inverse_dynamics_recovers_the_actions_of_a_linear_system() {
     eprintln!("inverse dynamics MSE {mse:.5}");
     // the actions have variance 1/3; the bound is 3% of it
     assert!(mse < 0.01, "inverse dynamics MSE {mse}");
+}
+
+/// `prediction` is optional in a config.toml (runs saved before it existed are ε models) and
+/// `x0` selects the x_0 form.
+#[test]
+fn prediction_defaults_to_epsilon_in_a_config_without_it() {
+    let cfg = tiny("Toy-v0");
+    let text = toml::to_string(&cfg).expect("serialize");
+    assert!(text.contains("prediction = \"epsilon\""), "{text}");
+    let old: String = text
+        .lines()
+        .filter(|l| !l.starts_with("prediction"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let back: D3dConfig = toml::from_str(&old).expect("parse");
+    assert_eq!(back.prediction, Prediction::Epsilon);
+    assert_eq!(back, cfg);
+    let x0: D3dConfig = toml::from_str(&old.replacen("env = ", "prediction = \"x0\"\nenv = ", 1))
+        .expect("parse x0");
+    assert_eq!(x0.prediction, Prediction::X0);
+    assert!(
+        toml::from_str::<D3dConfig>(&old.replacen("env = ", "prediction = \"v\"\nenv = ", 1))
+            .is_err()
+    );
 }
 
 #[test]

@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use d3d_nn::diffusion::{
-    BetaSchedule, Guidance, Inpaint, SampleOpts, Sampler, SamplerConfig, Temperature, WarmStart,
+    BetaSchedule, EpsFn, Guidance, Inpaint, Prediction, SampleOpts, Sampler, SamplerConfig,
+    Temperature, WarmStart,
 };
 use d3d_nn::inverse::{InvDynConfig, InverseDynamics};
 use d3d_nn::unet::{TemporalUnet, UnetConfig};
@@ -826,13 +827,19 @@ fn p_losses_ignores_the_conditioned_states() {
         let a = abar.index_select(0, t).reshape([-1, 1, 1]);
         (xt - a.sqrt() * &x0) / (a.ones_like() - &a).sqrt()
     };
-    let l = s.p_losses(&oracle, &x0, &t, Some(&first)).double_value(&[]);
+    let l = s
+        .p_losses(&oracle, Prediction::Epsilon, &x0, &t, Some(&first))
+        .double_value(&[]);
     assert!(l < 1e-6, "loss {l} (conditioned rows must weigh 0)");
-    let l_plain = s.p_losses(&oracle, &x0, &t, None).double_value(&[]);
+    let l_plain = s
+        .p_losses(&oracle, Prediction::Epsilon, &x0, &t, None)
+        .double_value(&[]);
     assert!(l_plain < 1e-6, "loss {l_plain}");
     // a zero model pays E[ε²] = 1 on the H−1 free rows, averaged over all H rows as DD does
     let zero = |xt: &Tensor, _t: &Tensor| xt.zeros_like();
-    let l = s.p_losses(&zero, &x0, &t, Some(&first)).double_value(&[]);
+    let l = s
+        .p_losses(&zero, Prediction::Epsilon, &x0, &t, Some(&first))
+        .double_value(&[]);
     let want = (h - 1) as f64 / h as f64;
     assert!((l - want).abs() < 0.03, "loss {l}, want {want}");
     // the oracle's error on the overwritten row is not zero, so the weight did the work
@@ -843,6 +850,71 @@ fn p_losses_ignores_the_conditioned_states() {
         e.square().mean(Kind::Float).double_value(&[])
     };
     assert!(l_row0 > 1e-3);
+}
+
+/// Under `Prediction::X0` the loss targets x_0 (an oracle returning it pays nothing, one
+/// returning ε pays) and the sampler takes the output as x̂_0: for a denoiser that knows a fixed
+/// target m, the x_0 form (returns m) and the ε form of the same knowledge (returns the ε
+/// that q_sample would pair with m) draw the same plans, step for step, with guidance too.
+#[test]
+fn x0_prediction_trains_on_x0_and_samples_like_the_equivalent_eps_model() {
+    let _rng = setup();
+    tch::manual_seed(21);
+    let s = BetaSchedule::cosine(100).expect("schedule");
+    let (b, h, obs) = (64, 8, 4);
+    let x0 = Tensor::rand([b, h, obs], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+    let t = s.sample_t(b);
+    let first = Inpaint::first_state(&x0.select(1, 0), h).expect("inpaint");
+    let knows_x0 = |_xt: &Tensor, _t: &Tensor| x0.shallow_clone();
+    let l = s
+        .p_losses(&knows_x0, Prediction::X0, &x0, &t, Some(&first))
+        .double_value(&[]);
+    assert!(l < 1e-12, "x0 loss of the x0 oracle: {l}");
+    let l_eps = s
+        .p_losses(&knows_x0, Prediction::Epsilon, &x0, &t, Some(&first))
+        .double_value(&[]);
+    assert!(l_eps > 0.5, "the same model judged as an ε model: {l_eps}");
+
+    // a target inside [−1, 1] (no clipping), the same for every window but the history row
+    let m = Tensor::rand([1, h, obs], (Kind::Float, Device::Cpu)) * 1.6 - 0.8;
+    let abar = s.tensors.alphas_cumprod.shallow_clone();
+    let x0_model = |xt: &Tensor, _t: &Tensor| m.expand_as(xt).contiguous();
+    let eps_model = |xt: &Tensor, t: &Tensor| {
+        let a = abar.index_select(0, t).reshape([-1, 1, 1]);
+        (xt - a.sqrt() * &m) / (a.ones_like() - &a).sqrt()
+    };
+    for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5, eta: 0.0 }] {
+        for guidance in [Guidance::Plain, Guidance::Cfg { w: 1.5 }] {
+            let c = SamplerConfig {
+                guidance: guidance.clone(),
+                ..cfg(sampler.clone(), Temperature::PaperVariance { alpha: 0.5 })
+            };
+            let run = |model: &EpsFn, prediction: Prediction| {
+                let o = SampleOpts {
+                    inpaint: Some(&first),
+                    seed: Some(3),
+                    prediction,
+                    ..SampleOpts::new([b, h, obs])
+                };
+                s.sample(model, &c, &o).expect("sample")
+            };
+            let a = run(&x0_model, Prediction::X0);
+            let e = run(&eps_model, Prediction::Epsilon);
+            let gap = max_abs(&a, &e);
+            assert!(
+                gap < 1e-3,
+                "{sampler} {guidance:?}: x0 vs ε form differ by {gap}"
+            );
+            // the free rows are the target, the history row the given state
+            let free = a.narrow(1, 1, h - 1) - m.narrow(1, 1, h - 1);
+            let off = free.abs().max().double_value(&[]);
+            assert!(
+                off < 1e-3,
+                "{sampler} {guidance:?}: plan off the target by {off}"
+            );
+            assert!(a.select(1, 0).equal(&x0.select(1, 0)));
+        }
+    }
 }
 
 #[test]
