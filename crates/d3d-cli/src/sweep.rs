@@ -36,6 +36,12 @@
 //!                                  # (a run is one cell whatever the seeds); with `preset` a
 //!                                  # run stands for the training seed in its config.toml and
 //!                                  # the sweep trains the other seeds
+//! configs = { "Walker2d-v4" = "sweeps/d3d-cpu-x0-walker2d.toml" }
+//!                                  # d3d/dt/defog with `preset`, optional: a full config
+//!                                  # (`d3d train --config`: a run's config.toml, edited) per
+//!                                  # env, trained there instead of the preset, its seed and
+//!                                  # (with `steps`) steps set per cell; checked before
+//!                                  # anything runs. The time estimate still uses the preset's
 //! ```
 //! Unknown keys, a missing required key, a dataset or policy file that is not there, a drop
 //! rate that is not a number or is outside [0, 1), duplicate labels, envs, seeds or rates are
@@ -60,7 +66,9 @@
 //! Each cell runs as child processes of this executable on one core (`--threads 1` and
 //! `RAYON_NUM_THREADS=1`, [`child_command`]):
 //! `d3d train --algo A --env ENV --dataset FILE --preset P [--steps N] --seed S --out CELL/run
-//! --threads 1 [--resume]` (`--resume` when `CELL/run/config.toml` exists), then `d3d eval
+//! --threads 1 [--resume]` (`--resume` when `CELL/run/config.toml` exists; `--config FILE`
+//! instead of `--preset` for an env in `configs`, and neither on `--resume`: a run keeps the
+//! config it started with), then `d3d eval
 //! --run CELL/run --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --dataset NAME
 //! --json CELL/results.json --threads 1` (`--estimation ..` for d3d); a td3 cell is `d3d eval
 //! --env ENV --policy P --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --json ..`.
@@ -246,6 +254,8 @@ struct AlgoSpec {
     /// Trained algos: already-trained run folders to evaluate instead of training, per
     /// (env, dataset name); such an algo has no other cells.
     runs: Option<Vec<PretrainedRun>>,
+    /// Trained algos: a full config file per env, trained instead of the preset there.
+    configs: Vec<(String, PathBuf)>,
 }
 
 /// One entry of an algo's `runs` table.
@@ -259,6 +269,14 @@ struct PretrainedRun {
 }
 
 impl AlgoSpec {
+    /// The `configs` file for `env`, if any.
+    fn config_for(&self, env: &str) -> Option<&Path> {
+        self.configs
+            .iter()
+            .find(|(e, _)| e == env)
+            .map(|(_, p)| p.as_path())
+    }
+
     /// Trains cells: an offline algo with a preset (one without is only its `runs`).
     fn trains(&self) -> bool {
         self.algo.trained() && self.preset.is_some()
@@ -480,6 +498,7 @@ fn parse(path: &Path) -> Result<Sweep> {
             "estimation",
             "policy",
             "runs",
+            "configs",
         ])?;
         let label: String = a.need("label")?;
         check_name(a, "label", &label)?;
@@ -511,6 +530,16 @@ fn parse(path: &Path) -> Result<Sweep> {
             if steps == Some(0) {
                 return Err(a.error("steps", "must be at least 1"));
             }
+            let configs = match a.table.get("configs") {
+                None => Vec::new(),
+                Some(_) if preset.is_none() => {
+                    return Err(a.error(
+                        "configs",
+                        "needs `preset` (an algo with `runs` alone trains nothing)",
+                    ))
+                }
+                Some(v) => env_configs(a, v, algo)?,
+            };
             let estimation = if algo == Algo::D3d {
                 let e: Vec<Estimation> = a.get("estimation")?.unwrap_or_else(|| {
                     vec![Estimation::Iterative, Estimation::Direct, Estimation::Hold]
@@ -539,9 +568,10 @@ fn parse(path: &Path) -> Result<Sweep> {
                 estimation,
                 policy: None,
                 runs,
+                configs,
             }
         } else {
-            for key in ["preset", "steps", "estimation", "runs"] {
+            for key in ["preset", "steps", "estimation", "runs", "configs"] {
                 if a.has(key) {
                     return Err(
                         a.error(key, "not for algo = \"td3\" (a frozen policy, not trained)")
@@ -556,6 +586,7 @@ fn parse(path: &Path) -> Result<Sweep> {
                 estimation: vec![Estimation::Hold],
                 policy: Some(a.need("policy")?),
                 runs: None,
+                configs: Vec::new(),
             }
         };
         algos.push(spec);
@@ -613,6 +644,18 @@ fn parse(path: &Path) -> Result<Sweep> {
             datasets,
             max_episode_steps: spec.max_episode_steps,
         });
+    }
+
+    // per-env configs name tasks of the sweep
+    for (a, keys) in algos.iter().zip(&algo_keys) {
+        for (env, _) in &a.configs {
+            if !tasks.iter().any(|t| &t.env == env) {
+                return Err(keys.error(
+                    &format!("configs.\"{env}\""),
+                    format!("{env} is not a task of the sweep"),
+                ));
+            }
+        }
     }
 
     // pretrained runs: each names a task and one of its datasets, and was made for that env
@@ -1460,8 +1503,15 @@ fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString> {
             task.datasets[d].path.clone().into_os_string(),
         ]);
     }
-    if let Some(p) = a.preset {
-        v.extend(["--preset".into(), preset_name(p).into()]);
+    // a resumed run keeps its own config.toml (`d3d train` refuses --config with --resume)
+    match (a.config_for(&task.env), resume) {
+        (Some(path), false) => v.extend(["--config".into(), path.as_os_str().to_owned()]),
+        (Some(_), true) => {}
+        (None, _) => {
+            if let Some(p) = a.preset {
+                v.extend(["--preset".into(), preset_name(p).into()]);
+            }
+        }
     }
     if let Some(s) = a.steps {
         v.extend(["--steps".into(), s.to_string().into()]);
@@ -2048,6 +2098,41 @@ fn self_exe() -> Result<PathBuf> {
     std::env::current_exe().context("cannot find the d3d executable")
 }
 
+/// An algo's `configs` table: `"ENV" = "CONFIG.toml"`, each file a full config of `algo` for
+/// that env as `d3d train --config` takes it (checked now, so a bad one fails before any cell).
+fn env_configs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<(String, PathBuf)>> {
+    let table = v
+        .as_table()
+        .ok_or_else(|| a.error("configs", "must be a table of \"ENV\" = \"CONFIG.toml\""))?;
+    let train_algo = match algo {
+        Algo::D3d => crate::train::Algo::D3d,
+        Algo::Dt => crate::train::Algo::Dt,
+        Algo::Defog => crate::train::Algo::Defog,
+        Algo::Td3 => return Err(a.error("configs", "not for algo = \"td3\"")),
+    };
+    let mut out = Vec::new();
+    for (env, v) in table {
+        let key = format!("configs.\"{env}\"");
+        let path = PathBuf::from(
+            v.as_str()
+                .ok_or_else(|| a.error(&key, "must be a config file's path"))?,
+        );
+        crate::train::check_config_file(train_algo, env, &path).map_err(|e| {
+            let msg = format!("{e:#}");
+            a.error(
+                &key,
+                format!(
+                    "{}: {}",
+                    path.display(),
+                    msg.split_whitespace().collect::<Vec<_>>().join(" ")
+                ),
+            )
+        })?;
+        out.push((env.clone(), path));
+    }
+    Ok(out)
+}
+
 /// An algo's `runs` table: `"ENV/DATASET" = "RUN_DIR"`, each folder a `d3d train` run of
 /// `algo` (checked against the tasks once they are read).
 fn pretrained_runs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<PretrainedRun>> {
@@ -2136,6 +2221,101 @@ mod tests {
         assert_eq!(sw.drop_rates, [0.0, 0.5]);
         assert_eq!(sw.algos[0].method(Estimation::Direct), "D3D-direct");
         assert_eq!(sw.algos[1].method(Estimation::Hold), "TD3");
+    }
+
+    /// `configs`: the env's cells train with `--config FILE` (not on resume, where the run keeps
+    /// its config), the other envs with the preset; a file for another env, one that is not a
+    /// config, or an env that is not a task is an error naming the key.
+    #[test]
+    fn per_env_configs_replace_the_preset_there() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let data = dir.path().join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let walker = dir.path().join("walker.toml");
+        let mut cfg = d3d_nn::d3d::Preset::Tiny.config("Walker2d-v4");
+        cfg.prediction = d3d_nn::diffusion::Prediction::X0;
+        std::fs::write(&walker, toml::to_string(&cfg).expect("toml")).expect("write");
+        let sweep = |configs: &str| {
+            format!(
+                "out = \"o\"\ndrop_rates = [0]\nseeds = [3]\n\
+                 [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+                 [[tasks]]\nenv = \"Walker2d-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+                 [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\n{configs}\n",
+                d = data.display()
+            )
+        };
+        let text = sweep(&format!(
+            "configs = {{ \"Walker2d-v4\" = \"{}\" }}",
+            walker.display()
+        ));
+        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let cells = cells(&sw);
+        let args = |i: usize, resume: bool| -> Vec<String> {
+            train_args(&sw, &cells[i], resume)
+                .into_iter()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect()
+        };
+        assert_eq!(cells[0].name, "Hopper-v4/a/D3D/seed3");
+        assert!(args(0, false).windows(2).any(|w| w == ["--preset", "tiny"]));
+        let w = args(1, false);
+        assert_eq!(cells[1].name, "Walker2d-v4/a/D3D/seed3");
+        assert!(w
+            .windows(2)
+            .any(|p| p == ["--config", &walker.display().to_string()]));
+        assert!(w.windows(2).any(|p| p == ["--seed", "3"]));
+        assert!(!w.contains(&"--preset".to_string()), "{w:?}");
+        let r = args(1, true);
+        assert!(r.contains(&"--resume".to_string()));
+        assert!(!r.contains(&"--config".to_string()) && !r.contains(&"--preset".to_string()));
+
+        let hopper_file = dir.path().join("hopper.toml");
+        std::fs::write(
+            &hopper_file,
+            toml::to_string(&d3d_nn::d3d::Preset::Tiny.config("Hopper-v4")).expect("toml"),
+        )
+        .expect("write");
+        let ant_file = dir.path().join("ant.toml");
+        std::fs::write(
+            &ant_file,
+            toml::to_string(&d3d_nn::d3d::Preset::Tiny.config("Ant-v4")).expect("toml"),
+        )
+        .expect("write");
+        let not_toml = dir.path().join("bad.toml");
+        std::fs::write(&not_toml, "horizon = \"long\"\n").expect("write");
+        for (configs, needle) in [
+            (
+                format!(
+                    "configs = {{ \"Walker2d-v4\" = \"{}\" }}",
+                    hopper_file.display()
+                ),
+                "key `algos[0].configs.\"Walker2d-v4\"`",
+            ),
+            (
+                format!(
+                    "configs = {{ \"Walker2d-v4\" = \"{}\" }}",
+                    not_toml.display()
+                ),
+                "not a D3D config",
+            ),
+            (
+                format!("configs = {{ \"Ant-v4\" = \"{}\" }}", ant_file.display()),
+                "Ant-v4 is not a task of the sweep",
+            ),
+            (
+                "configs = { \"Walker2d-v4\" = \"/no/such.toml\" }".to_string(),
+                "cannot read",
+            ),
+        ] {
+            let e = format!(
+                "{:#}",
+                parse(&write(dir.path(), &sweep(&configs)))
+                    .err()
+                    .expect("error")
+            );
+            assert!(e.contains(needle), "{needle}: {e}");
+            assert!(!e.contains('\n'), "one line: {e}");
+        }
     }
 
     #[test]

@@ -207,6 +207,30 @@ impl RunConfig for BcConfig {
     }
 }
 
+/// A config file for `algo` on `env`: read, parsed, made for `env`, and passing the config's
+/// own checks (the errors name no flag: the caller adds it).
+fn read_config_file<C: RunConfig>(algo: Algo, env: &str, path: &Path) -> Result<C> {
+    let text = std::fs::read_to_string(path).context("cannot read")?;
+    let cfg: C = toml::from_str(&text).with_context(|| format!("not a {} config", C::WHAT))?;
+    anyhow::ensure!(
+        cfg.env() == env,
+        "the config is for {}, not {env}",
+        cfg.env()
+    );
+    cfg.check(algo)?;
+    Ok(cfg)
+}
+
+/// Checks a config file as `d3d train --algo ALGO --env ENV --config PATH` would take it
+/// (`d3d sweep`'s per-env `configs`), before anything runs.
+pub fn check_config_file(algo: Algo, env: &str, path: &Path) -> Result<()> {
+    match algo {
+        Algo::D3d => read_config_file::<D3dConfig>(algo, env, path).map(drop),
+        Algo::Dt | Algo::Defog => read_config_file::<DtConfig>(algo, env, path).map(drop),
+        Algo::Bc => read_config_file::<BcConfig>(algo, env, path).map(drop),
+    }
+}
+
 /// The run's config on --resume (checked against --preset/--seed), else --config or the
 /// preset; then --steps and --seed.
 fn resolve_config<C: RunConfig>(
@@ -245,23 +269,8 @@ fn resolve_config<C: RunConfig>(
         cfg
     } else {
         let mut cfg = match &a.config {
-            Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("--config {}: cannot read", path.display()))?;
-                let cfg: C = toml::from_str(&text).with_context(|| {
-                    format!("--config {}: not a {} config", path.display(), C::WHAT)
-                })?;
-                anyhow::ensure!(
-                    cfg.env() == spec.id,
-                    "--config {}: the config is for {}, not --env {}",
-                    path.display(),
-                    cfg.env(),
-                    spec.id
-                );
-                cfg.check(a.algo)
-                    .with_context(|| format!("--config {}", path.display()))?;
-                cfg
-            }
+            Some(path) => read_config_file::<C>(a.algo, &spec.id, path)
+                .with_context(|| format!("--config {}", path.display()))?,
             None => from_preset(a.preset.unwrap_or(Preset::Cpu)),
         };
         if let Some(s) = a.seed {
