@@ -12,7 +12,9 @@
 //!
 //! `PLAN_CHECK_TRUE_DIMS=13,16` adds f_φ's action error with those dimensions of the planned
 //! s_{t+1} replaced by the true ones (which dimensions' errors cost the actions);
-//! `PLAN_CHECK_SHOW_DIM=12` prints dimension 12's planned and true s_{t+1} of the first windows.
+//! `PLAN_CHECK_SHOW_DIM=12` prints dimension 12's planned and true s_{t+1} of the first windows;
+//! `PLAN_CHECK_HISTORY=n` plans from n ≤ C states, `PLAN_CHECK_EPISODE_START=1` takes only
+//! windows that start an episode (with n = 1: the plan an episode's first decision gets).
 use d3d_core::planning::Planner;
 use d3d_core::sequence::SequenceData;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
@@ -30,7 +32,12 @@ fn main() -> anyhow::Result<()> {
     if let Some(w) = args.get(5) {
         model.cfg.sampler.guidance = d3d_nn::diffusion::Guidance::Cfg { w: w.parse()? };
     }
-    let (h, c) = (model.cfg.horizon, model.cfg.history);
+    let h = model.cfg.horizon;
+    let c = match std::env::var("PLAN_CHECK_HISTORY") {
+        Ok(v) => v.parse::<usize>()?.clamp(1, model.cfg.history),
+        Err(_) => model.cfg.history,
+    };
+    let at_start = std::env::var_os("PLAN_CHECK_EPISODE_START").is_some();
     let seq = SequenceData::new(&ds, h, &model.cfg.returns);
     let d = ds.obs_dim;
     let mut p = DiffusionPlanner::new(model);
@@ -41,7 +48,7 @@ fn main() -> anyhow::Result<()> {
     while hists.len() < n {
         let w = rng.random_range(0..seq.windows.len());
         let (k, o) = seq.windows[w];
-        if o + h > seq.episodes[k].len() {
+        if o + h > seq.episodes[k].len() || (at_start && o != 0) {
             continue;
         }
         let rows = seq.window_rows(w);

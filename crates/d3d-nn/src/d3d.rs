@@ -88,6 +88,13 @@ pub struct D3dConfig {
     pub lr: f64,
     /// Windows (and inverse-dynamics pairs) per step (Table II: 32).
     pub batch_size: usize,
+    /// Share of each batch's windows drawn from episode starts (windows that begin in an
+    /// episode's first H steps: the plans of its first H + C decisions), the rest uniform over
+    /// all windows (DD: 0, uniform; a config without the key is 0). Starts are ~3% of the
+    /// windows of 1000-step expert episodes, too rare for the planner to learn the first steps
+    /// from a standing pose (docs/results.md, Walker2d).
+    #[serde(default)]
+    pub start_share: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
     pub grad_clip: Option<f64>,
     /// EMA decay of the evaluation copy (DD: 0.995).
@@ -142,6 +149,7 @@ impl Preset {
             returns: ReturnConfig::default(),
             lr: 2e-4,
             batch_size: 32,
+            start_share: 0.0,
             grad_clip: None,
             ema_decay: 0.995,
             ema_every: 10,
@@ -256,6 +264,12 @@ impl D3dConfig {
                 ));
             }
         }
+        if !(0.0..=1.0).contains(&self.start_share) {
+            return bad(format!(
+                "start_share {} must lie in [0, 1]",
+                self.start_share
+            ));
+        }
         if self.batch_size < 1 || !self.lr.is_finite() || self.lr <= 0.0 {
             return bad(format!(
                 "batch size {} and learning rate {} must be positive",
@@ -319,6 +333,10 @@ pub struct TrainData {
     act: Tensor,
     /// Rows i whose next row i + 1 is in the same episode.
     pairs: Vec<i64>,
+    /// The windows that begin in their episode's first H steps, and the share of a batch drawn
+    /// from them.
+    starts: Vec<usize>,
+    start_share: f64,
 }
 
 impl TrainData {
@@ -357,16 +375,23 @@ impl TrainData {
         let act = Tensor::from_slice(&ds.actions)
             .reshape([n, ds.act_dim as i64])
             .to_device(device);
+        let starts: Vec<usize> = (0..seq.windows.len())
+            .filter(|&w| seq.windows[w].1 < cfg.horizon)
+            .collect();
         Ok(Self {
             seq,
             obs,
             act,
             pairs,
+            starts,
+            start_share: cfg.start_share,
         })
     }
 
-    /// `batch` windows (uniform over all window starts) and `batch` transition pairs, with the
-    /// conditioned history length c ~ U{1..=history} per window.
+    /// `batch` windows (uniform over all window starts; with the config's `start_share`, each
+    /// window with that probability one that begins in its episode's first H steps) and `batch` transition pairs,
+    /// with the conditioned history length c ~ U{1..=history} per window. With start_share 0 the
+    /// draws are those of a config without it.
     pub fn sample(&self, rng: &mut ChaCha8Rng, batch: usize, history: usize) -> SequenceBatch {
         let h = self.seq.horizon as i64;
         let dev = self.obs.device();
@@ -374,7 +399,14 @@ impl TrainData {
         let mut returns = Vec::with_capacity(batch);
         let mut lengths = Vec::with_capacity(batch);
         for _ in 0..batch {
-            let w = rng.random_range(0..self.seq.windows.len());
+            let w = if self.start_share > 0.0
+                && !self.starts.is_empty()
+                && rng.random_bool(self.start_share)
+            {
+                self.starts[rng.random_range(0..self.starts.len())]
+            } else {
+                rng.random_range(0..self.seq.windows.len())
+            };
             rows.extend(self.seq.window_rows(w).into_iter().map(|r| r as i64));
             returns.push(self.seq.window_return(w) as f32);
             lengths.push(rng.random_range(1..=history) as i64);

@@ -157,6 +157,54 @@ fn overfit_one_trajectory(prediction: Prediction) {
     }
 }
 
+/// `start_share`: that share of the windows begins in an episode's first H steps (its first
+/// state is one of those observations), the rest are uniform (where such windows are H in 50).
+#[test]
+fn start_share_draws_episode_starts() {
+    let (ds, _, _) = linear_dataset(40, 5);
+    let h = tiny("Toy-v0").horizon;
+    let early: Vec<&[f32]> = (0..40)
+        .flat_map(|e| (0..h).map(move |o| e * 50 + o))
+        .map(|i| ds.observation(i))
+        .collect();
+    let share_of_starts = |share: f64| {
+        let mut cfg = tiny("Toy-v0");
+        cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+        cfg.start_share = share;
+        let meta = D3dModel::fit_meta(&ds, &cfg);
+        let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let b = data.sample(&mut rng, 2000, cfg.history);
+        assert_eq!(b.states.size(), [2000, h as i64, 3]);
+        let normalized: Vec<f32> = early
+            .iter()
+            .flat_map(|o| {
+                o.iter()
+                    .enumerate()
+                    .map(|(j, x)| meta.normalizer.normalize_one(j, f64::from(*x)) as f32)
+            })
+            .collect();
+        let early = Tensor::from_slice(&normalized).reshape([-1, 3]);
+        // distance of each window's first state to the nearest early observation
+        let nearest = b
+            .states
+            .select(1, 0)
+            .cdist(&early, 2.0, None)
+            .amin(1, false);
+        let n = nearest.lt(1e-5).sum(Kind::Int64).int64_value(&[]);
+        n as f64 / 2000.0
+    };
+    let uniform = h as f64 / 50.0;
+    assert_eq!(share_of_starts(1.0), 1.0);
+    let half = share_of_starts(0.5);
+    assert!((half - (0.5 + 0.5 * uniform)).abs() < 0.04, "share {half}");
+    let none = share_of_starts(0.0);
+    assert!((none - uniform).abs() < 0.04, "share {none}");
+    let mut cfg = tiny("Toy-v0");
+    cfg.start_share = 1.5;
+    assert!(cfg.validate().is_err());
+}
+
 #[test]
 fn inverse_dynamics_recovers_the_actions_of_a_linear_system() {
     let _g = setup();
