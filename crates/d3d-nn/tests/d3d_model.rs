@@ -185,12 +185,9 @@ fn start_share_draws_episode_starts() {
             })
             .collect();
         let early = Tensor::from_slice(&normalized).reshape([-1, 3]);
-        // distance of each window's first state to the nearest early observation
-        let nearest = b
-            .states
-            .select(1, 0)
-            .cdist(&early, 2.0, None)
-            .amin(1, false);
+        // distance of each window's first state to the nearest early observation (compute
+        // mode 2: exact differences, not the matrix-product shortcut)
+        let nearest = Tensor::cdist(&b.states.select(1, 0), &early, 2.0, 2).amin(1, false);
         let n = nearest.lt(1e-5).sum(Kind::Int64).int64_value(&[]);
         n as f64 / 2000.0
     };
