@@ -90,9 +90,9 @@ pub struct D3dConfig {
     pub batch_size: usize,
     /// Share of each batch's windows drawn from episode starts (windows that begin in an
     /// episode's first H steps: the plans of its first H + C decisions), the rest uniform over
-    /// all windows (DD: 0, uniform; a config without the key is 0). Starts are ~3% of the
-    /// windows of 1000-step expert episodes, too rare for the planner to learn the first steps
-    /// from a standing pose (docs/results.md, Walker2d).
+    /// all windows (DD: 0, uniform; a config without the key is 0). With H = 32 such windows are
+    /// ~3% of those of 1000-step expert episodes, too few for the planner to learn the first
+    /// steps from a standing pose (docs/results.md, Walker2d).
     #[serde(default)]
     pub start_share: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
@@ -389,9 +389,9 @@ impl TrainData {
     }
 
     /// `batch` windows (uniform over all window starts; with the config's `start_share`, each
-    /// window with that probability one that begins in its episode's first H steps) and `batch` transition pairs,
-    /// with the conditioned history length c ~ U{1..=history} per window. With start_share 0 the
-    /// draws are those of a config without it.
+    /// window with that probability one that begins in its episode's first H steps) and `batch`
+    /// transition pairs, with the conditioned history length c ~ U{1..=history} per window.
+    /// With start_share 0 no extra number is drawn: the stream is the one from before the key.
     pub fn sample(&self, rng: &mut ChaCha8Rng, batch: usize, history: usize) -> SequenceBatch {
         let h = self.seq.horizon as i64;
         let dev = self.obs.device();

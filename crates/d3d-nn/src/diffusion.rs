@@ -14,7 +14,7 @@
 //! The denoiser predicts ε (DD: `predict_epsilon = True`, the default) or x_0 itself
 //! ([`Prediction::X0`]; Diffuser's locomotion config, `predict_epsilon = False`): its L2 target
 //! is then x_0 and the sampler uses its output as x̂_0 directly. With ε, x̂_0 = x_k/√ᾱ_k −
-//! √(1/ᾱ_k − 1) ε̂ multiplies the error of ε̂ by up to 1/√ᾱ_k (4·10³ at the top step of K = 100),
+//! √(1/ᾱ_k − 1) ε̂ multiplies the error of ε̂ by up to 1/√ᾱ_k (2·10³ at the top step of K = 100),
 //! so a dimension the model cannot predict lands at the [−1, 1] clip with a random sign; an x_0
 //! model's L2 optimum for it is its conditional mean (docs/results.md, Walker2d).
 //!
@@ -25,9 +25,9 @@ use tch::{Device, Kind, Tensor};
 use crate::NnError;
 
 /// The denoiser as the sampler and the loss call it: (x: [n, H, obs], t: [n] int64) -> ε̂ (or
-/// x̂_0 under [`Prediction::X0`]): [n, H, obs]. Under [`Guidance::Cfg`] the sampler passes n = 2B rows, the conditional pass
-/// first (rows 0..B) and the unconditional second (rows B..2B) — one U-Net call per step
-/// ([`crate::unet::TemporalUnet::guided_eps`] builds it).
+/// x̂_0 under [`Prediction::X0`]): [n, H, obs]. Under [`Guidance::Cfg`] the sampler passes
+/// n = 2B rows, the conditional pass first (rows 0..B) and the unconditional second (rows
+/// B..2B) — one U-Net call per step ([`crate::unet::TemporalUnet::guided_eps`] builds it).
 pub type EpsFn<'a> = dyn Fn(&Tensor, &Tensor) -> Tensor + 'a;
 
 /// The per-step tables of a schedule, one entry per diffusion index k ∈ [0, K).
