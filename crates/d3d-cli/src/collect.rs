@@ -210,10 +210,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
 fn check_out(out: &Path) -> Result<()> {
     let flag = || format!("--out {}", out.display());
     anyhow::ensure!(!out.is_dir(), "{}: is a folder, not a file path", flag());
-    let dir = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
+    let dir = d3d_core::fsx::folder_of(out);
     std::fs::create_dir_all(dir)
         .with_context(|| format!("{}: cannot create the folder {}", flag(), dir.display()))?;
     d3d_core::fsx::temp_in(dir, ".d3d-collect.", ".probe")

@@ -2117,17 +2117,8 @@ fn env_configs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<(String, Pat
             v.as_str()
                 .ok_or_else(|| a.error(&key, "must be a config file's path"))?,
         );
-        crate::train::check_config_file(train_algo, env, &path).map_err(|e| {
-            let msg = format!("{e:#}");
-            a.error(
-                &key,
-                format!(
-                    "{}: {}",
-                    path.display(),
-                    msg.split_whitespace().collect::<Vec<_>>().join(" ")
-                ),
-            )
-        })?;
+        crate::train::check_config_file(train_algo, env, &path)
+            .map_err(|e| a.error(&key, format!("{}: {}", path.display(), crate::one_line(&e))))?;
         out.push((env.clone(), path));
     }
     Ok(out)

@@ -5,13 +5,19 @@
 use std::io::Write;
 use std::path::Path;
 
+/// The folder a file at `path` goes in (`.` for a bare file name), where its temporary file is
+/// made.
+pub fn folder_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
 /// Writes `bytes` to `path` atomically (temp file in the same folder, fsync, rename),
 /// creating the folder if needed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
+    let dir = folder_of(path);
     std::fs::create_dir_all(dir)?;
     let mut tmp = temp_in(dir, "", ".tmp")?;
     tmp.write_all(bytes)?;

@@ -127,10 +127,7 @@ pub fn write_d4rl(path: impl AsRef<Path>, dataset: &Dataset) -> Result<(), DataE
     let name = path
         .file_name()
         .ok_or_else(|| fail(DataErrorKind::Invalid("not a file path".into())))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = d3d_core::fsx::folder_of(path);
     // a missing folder is made, as write_atomic does for every other result
     std::fs::create_dir_all(dir).map_err(|e| {
         fail(DataErrorKind::Io(format!(

@@ -25,10 +25,7 @@ pub fn save(path: &Path, stores: &[(&str, &VarStore)]) -> Result<(), NnError> {
 /// Writes named tensors to `path` as safetensors, atomically (temp file in the same folder,
 /// then rename).
 pub fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), NnError> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    let dir = d3d_core::fsx::folder_of(path);
     std::fs::create_dir_all(dir).map_err(|e| NnError::file(dir, e))?;
     let tmp =
         d3d_core::fsx::temp_in(dir, ".tmp", ".safetensors").map_err(|e| NnError::file(dir, e))?;

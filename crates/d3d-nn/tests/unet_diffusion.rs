@@ -812,6 +812,17 @@ fn warm_start_noises_the_previous_plan() {
     assert!(s.sample(&model, &cfg(Sampler::Ddpm, temp), &o).is_err());
 }
 
+/// The ε that q_sample pairs x_k with when the clean sequence is `x0`:
+/// (x_k − √ᾱ_k x_0) / √(1 − ᾱ_k). x0 broadcasts against x_k.
+fn eps_knowing(s: &BetaSchedule, xt: &Tensor, t: &Tensor, x0: &Tensor) -> Tensor {
+    let a = s
+        .tensors
+        .alphas_cumprod
+        .index_select(0, t)
+        .reshape([-1, 1, 1]);
+    (xt - a.sqrt() * x0) / (a.ones_like() - &a).sqrt()
+}
+
 #[test]
 fn p_losses_ignores_the_conditioned_states() {
     let _rng = setup();
@@ -822,11 +833,7 @@ fn p_losses_ignores_the_conditioned_states() {
     let t = s.sample_t(b);
     let first = Inpaint::first_state(&x0.select(1, 0), h).expect("inpaint");
     // a model that knows x_0 recovers ε exactly wherever x_k was not overwritten
-    let abar = s.tensors.alphas_cumprod.shallow_clone();
-    let oracle = |xt: &Tensor, t: &Tensor| {
-        let a = abar.index_select(0, t).reshape([-1, 1, 1]);
-        (xt - a.sqrt() * &x0) / (a.ones_like() - &a).sqrt()
-    };
+    let oracle = |xt: &Tensor, t: &Tensor| eps_knowing(&s, xt, t, &x0);
     let l = s
         .p_losses(&oracle, Prediction::Epsilon, &x0, &t, Some(&first))
         .double_value(&[]);
@@ -877,12 +884,8 @@ fn x0_prediction_trains_on_x0_and_samples_like_the_equivalent_eps_model() {
 
     // a target inside [−1, 1] (no clipping), the same for every window but the history row
     let m = Tensor::rand([1, h, obs], (Kind::Float, Device::Cpu)) * 1.6 - 0.8;
-    let abar = s.tensors.alphas_cumprod.shallow_clone();
     let x0_model = |xt: &Tensor, _t: &Tensor| m.expand_as(xt).contiguous();
-    let eps_model = |xt: &Tensor, t: &Tensor| {
-        let a = abar.index_select(0, t).reshape([-1, 1, 1]);
-        (xt - a.sqrt() * &m) / (a.ones_like() - &a).sqrt()
-    };
+    let eps_model = |xt: &Tensor, t: &Tensor| eps_knowing(&s, xt, t, &m);
     for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5, eta: 0.0 }] {
         for guidance in [Guidance::Plain, Guidance::Cfg { w: 1.5 }] {
             let c = SamplerConfig {
