@@ -96,7 +96,9 @@
 //!
 //! # `--report`
 //! Writes the results below from the cells done so far and runs nothing (no `sweep.jsonl`
-//! events): the tables of a grid that takes several sessions, or of a killed sweep.
+//! events): the tables of a grid that takes several sessions, or of a killed sweep. The
+//! datasets need not exist here (only the cells' results are read), so a clone of a grid's
+//! committed results can be tabled without them.
 //!
 //! # `--dry-run`
 //! Prints every cell with its status (done; partial, with the step of the run's last
@@ -420,7 +422,15 @@ fn disk_size(path: &Path) -> u64 {
         .unwrap_or(0)
 }
 
-fn parse(path: &Path) -> Result<Sweep> {
+/// Whether the datasets a sweep names must exist: to run or list cells they must; `--report`
+/// only reads the cells' results, so a grid finished on another machine can be tabled there.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Datasets {
+    Needed,
+    Optional,
+}
+
+fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
     let file = path.display().to_string();
     let text =
         std::fs::read_to_string(path).with_context(|| format!("sweep file {file}: cannot read"))?;
@@ -628,7 +638,7 @@ fn parse(path: &Path) -> Result<Sweep> {
                 for name in table.keys() {
                     check_name(&d, name, name)?;
                     let path: PathBuf = d.need::<String>(name)?.into();
-                    if !path.exists() {
+                    if need == Datasets::Needed && !path.exists() {
                         return Err(d.error(name, format!("{}: no such file", path.display())));
                     }
                     datasets.push(DatasetRef {
@@ -1201,7 +1211,12 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     if args.jobs == Some(0) {
         anyhow::bail!("--jobs: must be at least 1");
     }
-    let sw = parse(&args.config)?;
+    let need = if args.report {
+        Datasets::Optional
+    } else {
+        Datasets::Needed
+    };
+    let sw = parse(&args.config, need)?;
     let cells = cells(&sw);
     let jobs = args.jobs.or(sw.jobs).unwrap_or_else(crate::cores);
     if args.dry_run {
@@ -2197,7 +2212,7 @@ mod tests {
              [[algos]]\nlabel = \"TD3\"\nalgo = \"td3\"\npolicy = \"expert\"\n",
             d = data.display()
         );
-        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let sw = parse(&write(dir.path(), &text), Datasets::Needed).expect("parse");
         let names: Vec<String> = cells(&sw).into_iter().map(|c| c.name).collect();
         assert_eq!(
             names,
@@ -2212,6 +2227,27 @@ mod tests {
         assert_eq!(sw.drop_rates, [0.0, 0.5]);
         assert_eq!(sw.algos[0].method(Estimation::Direct), "D3D-direct");
         assert_eq!(sw.algos[1].method(Estimation::Hold), "TD3");
+    }
+
+    /// A dataset that is not there stops a sweep that runs or lists cells, naming the key and
+    /// the path, but not `--report`, which only reads results.
+    #[test]
+    fn missing_datasets_are_an_error_but_for_the_report() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let gone = dir.path().join("gone.hdf5");
+        let text = format!(
+            "out = \"o\"\ndrop_rates = [0]\nseeds = [0]\n\
+             [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ expert = \"{}\" }}\n\
+             [[algos]]\nlabel = \"DT\"\nalgo = \"dt\"\npreset = \"tiny\"\n",
+            gone.display()
+        );
+        let p = write(dir.path(), &text);
+        let e = format!("{:#}", parse(&p, Datasets::Needed).err().expect("an error"));
+        assert!(e.contains("datasets.expert"), "{e}");
+        assert!(e.contains("gone.hdf5: no such file"), "{e}");
+        let sw = parse(&p, Datasets::Optional).expect("parse for --report");
+        let names: Vec<String> = cells(&sw).into_iter().map(|c| c.name).collect();
+        assert_eq!(names, ["Hopper-v4/expert/DT/seed0"]);
     }
 
     /// `configs`: the env's cells train with `--config FILE` (not on resume, where the run keeps
@@ -2239,7 +2275,7 @@ mod tests {
             "configs = {{ \"Walker2d-v4\" = \"{}\" }}",
             walker.display()
         ));
-        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let sw = parse(&write(dir.path(), &text), Datasets::Needed).expect("parse");
         let cells = cells(&sw);
         let args = |i: usize, resume: bool| -> Vec<String> {
             train_args(&sw, &cells[i], resume)
@@ -2300,7 +2336,7 @@ mod tests {
         ] {
             let e = format!(
                 "{:#}",
-                parse(&write(dir.path(), &sweep(&configs)))
+                parse(&write(dir.path(), &sweep(&configs)), Datasets::Needed)
                     .err()
                     .expect("error")
             );
@@ -2320,7 +2356,7 @@ mod tests {
             ("[0.2, 0.2]", "key `drop_rates[1]`: 0.2 is listed twice"),
         ] {
             let p = write(dir.path(), &format!("drop_rates = {rates}\n{base}"));
-            let e = format!("{:#}", parse(&p).err().expect("an error"));
+            let e = format!("{:#}", parse(&p, Datasets::Needed).err().expect("an error"));
             assert!(e.contains(needle), "{e}");
         }
     }
@@ -2363,7 +2399,7 @@ mod tests {
             o = out.display(),
             d = data.display()
         );
-        let sw = parse(&write(dir.path(), &text)).expect("parse");
+        let sw = parse(&write(dir.path(), &text), Datasets::Needed).expect("parse");
         let cells = cells(&sw);
         let name = |seed: u64| format!("Hopper-v4/a/D3D/seed{seed}");
         assert_eq!(cells[0].name, name(0));
