@@ -16,6 +16,7 @@ use d3d_mujoco::EnvOptions;
 use d3d_nn::bc::{train_bc, BcConfig};
 use d3d_nn::d3d::{read_config, D3dConfig, Preset, CONFIG_FILE};
 use d3d_nn::d3d_train::train_d3d;
+use d3d_nn::diffusion::Prediction;
 use d3d_nn::dt::DtConfig;
 use d3d_nn::dt_train::train_dt;
 use d3d_nn::policy::PolicyMeta;
@@ -301,7 +302,8 @@ fn train_bar(name: &str, len: usize) -> Result<ProgressBar> {
 
 fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
     let cfg: D3dConfig = resolve_config(a, spec, |p| p.config(&spec.id))?;
-    if cfg.normalizer == NormalizerKind::Cdf {
+    // with x₀-prediction the stretched dims did no harm (docs/results.md, Walker2d expert)
+    if cfg.normalizer == NormalizerKind::Cdf && cfg.prediction == Prediction::Epsilon {
         warn_narrow_dims(&a.dataset, ds);
     }
     let bar = train_bar("D3D", cfg.train_steps)?;
@@ -328,7 +330,8 @@ fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Resu
 }
 
 /// Dimensions the `cdf` normalizer stretches from a tiny range over most of [−1, 1]
-/// ([`narrow_dims`]: central 90% within 5% of the range) get a warning naming them.
+/// ([`narrow_dims`]: central 90% within 5% of the range) get a warning naming them, for an
+/// ε-predicting model.
 fn warn_narrow_dims(path: &Path, ds: &Dataset) {
     let narrow = narrow_dims(&ds.observations, ds.obs_dim, 0.05);
     if narrow.is_empty() {
@@ -341,8 +344,8 @@ fn warn_narrow_dims(path: &Path, ds: &Dataset) {
     eprintln!(
         "warning: --dataset {}: 90% of the values of dims {} lie in under 5% of their range; the \
          `cdf` normalizer stretches them (and their jitter) over most of [-1, 1], which made our \
-         Walker2d expert model plan worse than holding the state; `normalizer = \"limits\"` in a \
-         --config keeps them narrow (docs/d3d.md)",
+         ε-predicting Walker2d expert model plan worse than holding the state; \
+         `prediction = \"x0\"` in a --config fixed that (docs/results.md, Walker2d-v4 — expert)",
         path.display(),
         dims.join(", ")
     );
