@@ -36,7 +36,7 @@
 //!                                  # (a run is one cell whatever the seeds); with `preset` a
 //!                                  # run stands for the training seed in its config.toml and
 //!                                  # the sweep trains the other seeds
-//! configs = { "Walker2d-v4" = "sweeps/walker2d-d3d.toml" }
+//! configs = { "Walker2d-v4" = "sweeps/walker2d-d3d-cpu.toml" }
 //!                                  # d3d/dt/defog with `preset`, optional: a full config
 //!                                  # (`d3d train --config`: a run's config.toml, edited) per
 //!                                  # env, trained there instead of the preset, its seed and
