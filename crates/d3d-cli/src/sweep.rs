@@ -68,7 +68,9 @@
 //! `d3d train --algo A --env ENV --dataset FILE --preset P [--steps N] --seed S --out CELL/run
 //! --threads 1 [--resume]` (`--resume` when `CELL/run/config.toml` exists; `--config FILE`
 //! instead of `--preset` for an env in `configs`, and neither on `--resume`: a run keeps the
-//! config it started with), then `d3d eval
+//! config it started with; a cell whose run has another config than the one the sweep gives it
+//! now, after a `configs`, `preset` or `steps` change, is named in a warning and in `--dry-run`
+//! as `other config`, and kept: delete its folder to redo it), then `d3d eval
 //! --run CELL/run --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --dataset NAME
 //! --json CELL/results.json --threads 1` (`--estimation ..` for d3d); a td3 cell is `d3d eval
 //! --env ENV --policy P --drop-rates .. --episodes N --seed EVAL_SEED --label LABEL --json ..`.
@@ -196,6 +198,16 @@ impl Algo {
     /// Trained offline on a dataset (one cell per dataset and seed); td3 is evaluated only.
     fn trained(self) -> bool {
         self != Algo::Td3
+    }
+
+    /// The `d3d train --algo` of a trained algo.
+    fn train_algo(self) -> Option<crate::train::Algo> {
+        match self {
+            Algo::D3d => Some(crate::train::Algo::D3d),
+            Algo::Dt => Some(crate::train::Algo::Dt),
+            Algo::Defog => Some(crate::train::Algo::Defog),
+            Algo::Td3 => None,
+        }
     }
 }
 
@@ -886,6 +898,29 @@ enum Status {
     Todo,
 }
 
+/// A trained cell whose run (finished or partial) has another config than the one the sweep
+/// gives the cell now (its `configs` file, `preset` or `steps` changed since): what the sweep
+/// would train it from, for a warning. The cell keeps its results; the sweep does not delete
+/// a run to retrain it.
+fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
+    let dir = cell.run_dir();
+    if !cell.trains(sw) || !dir.join("config.toml").is_file() {
+        return None;
+    }
+    let a = &sw.algos[cell.algo];
+    let env = &sw.tasks[cell.task].env;
+    let (algo, preset, seed) = (a.algo.train_algo()?, a.preset?, cell.seed?);
+    let config = a.config_for(env);
+    match crate::train::run_has_config(algo, env, &dir, config, preset, seed, a.steps) {
+        Ok(false) => Some(match config {
+            Some(p) => p.display().to_string(),
+            None => format!("preset `{}`", preset_name(preset)),
+        }),
+        // an unreadable config.toml is the training's error to report
+        Ok(true) | Err(_) => None,
+    }
+}
+
 fn status(sw: &Sweep, cell: &Cell) -> Status {
     let algo = &sw.algos[cell.algo];
     let mut stale_results = false;
@@ -1275,10 +1310,15 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     let (mut total, mut longest) = (0.0f64, 0.0f64);
     let mut placeholders: Vec<&str> = Vec::new();
     let (mut n_done, mut n_partial, mut n_todo) = (0, 0, 0);
+    let mut other_configs: Vec<String> = Vec::new();
     for cell in cells {
         let st = status(sw, cell);
         let a = &sw.algos[cell.algo];
-        let text = match &st {
+        let other = other_config(sw, cell);
+        if let Some(want) = &other {
+            other_configs.push(format!("{} (the sweep's: {want})", cell.name));
+        }
+        let mut text = match &st {
             Status::Done => {
                 n_done += 1;
                 "done".to_string()
@@ -1299,6 +1339,9 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
                 "to do".into()
             }
         };
+        if other.is_some() {
+            text.push_str(", other config");
+        }
         let secs = time_estimate(sw, cell, &st, &cal);
         let c = cost(a.algo, a.preset);
         let calibrated = (!cell.trains(sw) || cal.factor(cell.algo, Phase::Train).is_some())
@@ -1359,6 +1402,27 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
             placeholders.join(", ")
         );
     }
+    warn_other_configs(&other_configs);
+}
+
+/// The cells of [`other_config`], each with what the sweep would train it from.
+fn warn_other_configs(cells: &[String]) {
+    if cells.is_empty() {
+        return;
+    }
+    eprintln!(
+        "warning: {} cell{} trained with another config than the sweep gives {} now, kept as \
+         {} (delete a cell's folder to redo it with the sweep's): {}",
+        cells.len(),
+        if cells.len() == 1 { " was" } else { "s were" },
+        if cells.len() == 1 { "it" } else { "them" },
+        if cells.len() == 1 {
+            "it is"
+        } else {
+            "they are"
+        },
+        cells.join("; ")
+    );
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -1620,6 +1684,11 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
         None,
         serde_json::json!({"config": sw.file, "cells": cells.len(), "jobs": jobs, "pid": std::process::id()}),
     )?;
+    let other: Vec<String> = cells
+        .iter()
+        .filter_map(|c| other_config(sw, c).map(|w| format!("{} (the sweep's: {w})", c.name)))
+        .collect();
+    warn_other_configs(&other);
     let mut pending: VecDeque<usize> = VecDeque::new();
     for (i, c) in cells.iter().enumerate() {
         if matches!(status(sw, c), Status::Done) {
@@ -2119,11 +2188,8 @@ fn env_configs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<(String, Pat
     let table = v
         .as_table()
         .ok_or_else(|| a.error("configs", "must be a table of \"ENV\" = \"CONFIG.toml\""))?;
-    let train_algo = match algo {
-        Algo::D3d => crate::train::Algo::D3d,
-        Algo::Dt => crate::train::Algo::Dt,
-        Algo::Defog => crate::train::Algo::Defog,
-        Algo::Td3 => return Err(a.error("configs", "not for algo = \"td3\"")),
+    let Some(train_algo) = algo.train_algo() else {
+        return Err(a.error("configs", "not for algo = \"td3\""));
     };
     let mut out = Vec::new();
     for (env, v) in table {
@@ -2227,6 +2293,59 @@ mod tests {
         assert_eq!(sw.drop_rates, [0.0, 0.5]);
         assert_eq!(sw.algos[0].method(Estimation::Direct), "D3D-direct");
         assert_eq!(sw.algos[1].method(Estimation::Hold), "TD3");
+    }
+
+    /// A cell's run with another config than the sweep gives the cell now (the preset's where
+    /// the sweep names a `configs` file, other steps than the preset's) is named with what the
+    /// sweep would train it from; a run with the sweep's config, or no run, is not.
+    #[test]
+    fn runs_with_another_config_are_named() {
+        use d3d_nn::d3d::D3dConfig;
+        let dir = tempfile::tempdir().expect("tmp");
+        let data = dir.path().join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let walker = dir.path().join("walker.toml");
+        let mut x0 = Preset::Tiny.config("Walker2d-v4");
+        x0.prediction = d3d_nn::diffusion::Prediction::X0;
+        std::fs::write(&walker, toml::to_string(&x0).expect("toml")).expect("write");
+        let text = format!(
+            "out = \"{o}\"\ndrop_rates = [0]\nseeds = [3]\n\
+             [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+             [[tasks]]\nenv = \"Walker2d-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\n\
+             configs = {{ \"Walker2d-v4\" = \"{w}\" }}\n",
+            o = dir.path().join("o").display(),
+            d = data.display(),
+            w = walker.display()
+        );
+        let sw = parse(&write(dir.path(), &text), Datasets::Needed).expect("parse");
+        let cells = cells(&sw);
+        assert_eq!(cells[0].name, "Hopper-v4/a/D3D/seed3");
+        assert_eq!(cells[1].name, "Walker2d-v4/a/D3D/seed3");
+        assert!(cells.iter().all(|c| other_config(&sw, c).is_none()));
+        let put = |i: usize, mut cfg: D3dConfig| {
+            cfg.seed = 3;
+            let run = cells[i].run_dir();
+            std::fs::create_dir_all(&run).expect("mkdir");
+            let text = toml::to_string(&cfg).expect("toml");
+            std::fs::write(run.join("config.toml"), text).expect("write");
+        };
+        put(0, Preset::Tiny.config("Hopper-v4"));
+        assert_eq!(other_config(&sw, &cells[0]), None);
+        let mut longer = Preset::Tiny.config("Hopper-v4");
+        longer.train_steps += 1;
+        put(0, longer);
+        assert_eq!(
+            other_config(&sw, &cells[0]).as_deref(),
+            Some("preset `tiny`")
+        );
+        put(1, Preset::Tiny.config("Walker2d-v4"));
+        assert_eq!(
+            other_config(&sw, &cells[1]),
+            Some(walker.display().to_string())
+        );
+        put(1, x0);
+        assert_eq!(other_config(&sw, &cells[1]), None);
     }
 
     /// A dataset that is not there stops a sweep that runs or lists cells, naming the key and

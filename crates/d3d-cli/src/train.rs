@@ -232,6 +232,57 @@ pub fn check_config_file(algo: Algo, env: &str, path: &Path) -> Result<()> {
     }
 }
 
+/// Whether the run in `dir` has the config `d3d train --algo ALGO --env ENV` would give it from
+/// `config` (a --config file) or else `preset`, with `seed` and `steps` (when given): what
+/// `d3d sweep` checks a finished or partial cell's run against. Compared after parsing, so a
+/// file that leaves keys to their defaults matches the run's written-out config.
+pub fn run_has_config(
+    algo: Algo,
+    env: &str,
+    dir: &Path,
+    config: Option<&Path>,
+    preset: Preset,
+    seed: u64,
+    steps: Option<usize>,
+) -> Result<bool> {
+    match algo {
+        Algo::D3d => {
+            same_config::<D3dConfig>(algo, env, dir, config, seed, steps, || preset.config(env))
+        }
+        Algo::Dt | Algo::Defog => {
+            same_config::<DtConfig>(algo, env, dir, config, seed, steps, || {
+                DtConfig::preset(preset, env, algo == Algo::Defog)
+            })
+        }
+        Algo::Bc => same_config::<BcConfig>(algo, env, dir, config, seed, steps, || {
+            BcConfig::preset(preset, env)
+        }),
+    }
+}
+
+fn same_config<C: RunConfig + serde::Serialize>(
+    algo: Algo,
+    env: &str,
+    dir: &Path,
+    config: Option<&Path>,
+    seed: u64,
+    steps: Option<usize>,
+    from_preset: impl FnOnce() -> C,
+) -> Result<bool> {
+    let run = C::read_run(dir)?;
+    let mut want = match config {
+        Some(path) => {
+            read_config_file::<C>(algo, env, path).with_context(|| format!("{}", path.display()))?
+        }
+        None => from_preset(),
+    };
+    want.set_seed(seed);
+    if let Some(s) = steps {
+        want.set_steps(s);
+    }
+    Ok(toml::Value::try_from(&run)? == toml::Value::try_from(&want)?)
+}
+
 /// The run's config on --resume (checked against --preset/--seed), else --config or the
 /// preset; then --steps and --seed.
 fn resolve_config<C: RunConfig>(
