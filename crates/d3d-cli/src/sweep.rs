@@ -1310,14 +1310,11 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     let (mut total, mut longest) = (0.0f64, 0.0f64);
     let mut placeholders: Vec<&str> = Vec::new();
     let (mut n_done, mut n_partial, mut n_todo) = (0, 0, 0);
-    let mut other_configs: Vec<String> = Vec::new();
+    let mut other_configs: Vec<(&str, String)> = Vec::new();
     for cell in cells {
         let st = status(sw, cell);
         let a = &sw.algos[cell.algo];
         let other = other_config(sw, cell);
-        if let Some(want) = &other {
-            other_configs.push(format!("{} (the sweep's: {want})", cell.name));
-        }
         let mut text = match &st {
             Status::Done => {
                 n_done += 1;
@@ -1339,8 +1336,9 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
                 "to do".into()
             }
         };
-        if other.is_some() {
+        if let Some(want) = other {
             text.push_str(", other config");
+            other_configs.push((cell.name.as_str(), want));
         }
         let secs = time_estimate(sw, cell, &st, &cal);
         let c = cost(a.algo, a.preset);
@@ -1405,23 +1403,20 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     warn_other_configs(&other_configs);
 }
 
-/// The cells of [`other_config`], each with what the sweep would train it from.
-fn warn_other_configs(cells: &[String]) {
+/// The cells of [`other_config`] (name, what the sweep would train it from), one warning.
+fn warn_other_configs(cells: &[(&str, String)]) {
     if cells.is_empty() {
         return;
     }
+    let list: Vec<String> = cells
+        .iter()
+        .map(|(name, want)| format!("{name} (the sweep's: {want})"))
+        .collect();
     eprintln!(
-        "warning: {} cell{} trained with another config than the sweep gives {} now, kept as \
-         {} (delete a cell's folder to redo it with the sweep's): {}",
+        "warning: trained with another config than the sweep gives them now, {} of its cells \
+         are kept as they are (delete a cell's folder to redo it with the sweep's): {}",
         cells.len(),
-        if cells.len() == 1 { " was" } else { "s were" },
-        if cells.len() == 1 { "it" } else { "them" },
-        if cells.len() == 1 {
-            "it is"
-        } else {
-            "they are"
-        },
-        cells.join("; ")
+        list.join("; ")
     );
 }
 
@@ -1684,9 +1679,9 @@ fn run_cells(sw: &Sweep, cells: &[Cell], jobs: usize) -> Result<Vec<Failure>> {
         None,
         serde_json::json!({"config": sw.file, "cells": cells.len(), "jobs": jobs, "pid": std::process::id()}),
     )?;
-    let other: Vec<String> = cells
+    let other: Vec<(&str, String)> = cells
         .iter()
-        .filter_map(|c| other_config(sw, c).map(|w| format!("{} (the sweep's: {w})", c.name)))
+        .filter_map(|c| other_config(sw, c).map(|w| (c.name.as_str(), w)))
         .collect();
     warn_other_configs(&other);
     let mut pending: VecDeque<usize> = VecDeque::new();
@@ -2258,6 +2253,7 @@ fn pretrained_runs(a: &Keys, v: &toml::Value, algo: Algo) -> Result<Vec<Pretrain
 #[cfg(test)]
 mod tests {
     use super::*;
+    use d3d_nn::d3d::D3dConfig;
 
     fn write(dir: &Path, text: &str) -> PathBuf {
         let p = dir.join("s.toml");
@@ -2295,19 +2291,25 @@ mod tests {
         assert_eq!(sw.algos[1].method(Estimation::Hold), "TD3");
     }
 
+    /// In `dir`: a stand-in dataset file (parsing only checks that it exists) and a `configs`
+    /// file for Walker2d, the tiny preset with x₀-prediction; their paths and that config.
+    fn dataset_and_x0_walker_config(dir: &Path) -> (PathBuf, PathBuf, D3dConfig) {
+        let data = dir.join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let walker = dir.join("walker.toml");
+        let mut x0 = Preset::Tiny.config("Walker2d-v4");
+        x0.prediction = d3d_nn::diffusion::Prediction::X0;
+        std::fs::write(&walker, toml::to_string(&x0).expect("toml")).expect("write");
+        (data, walker, x0)
+    }
+
     /// A cell's run with another config than the sweep gives the cell now (the preset's where
     /// the sweep names a `configs` file, other steps than the preset's) is named with what the
     /// sweep would train it from; a run with the sweep's config, or no run, is not.
     #[test]
     fn runs_with_another_config_are_named() {
-        use d3d_nn::d3d::D3dConfig;
         let dir = tempfile::tempdir().expect("tmp");
-        let data = dir.path().join("d.hdf5");
-        std::fs::write(&data, b"x").expect("write");
-        let walker = dir.path().join("walker.toml");
-        let mut x0 = Preset::Tiny.config("Walker2d-v4");
-        x0.prediction = d3d_nn::diffusion::Prediction::X0;
-        std::fs::write(&walker, toml::to_string(&x0).expect("toml")).expect("write");
+        let (data, walker, x0) = dataset_and_x0_walker_config(dir.path());
         let text = format!(
             "out = \"{o}\"\ndrop_rates = [0]\nseeds = [3]\n\
              [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
@@ -2375,12 +2377,7 @@ mod tests {
     #[test]
     fn per_env_configs_replace_the_preset_there() {
         let dir = tempfile::tempdir().expect("tmp");
-        let data = dir.path().join("d.hdf5");
-        std::fs::write(&data, b"x").expect("write");
-        let walker = dir.path().join("walker.toml");
-        let mut cfg = d3d_nn::d3d::Preset::Tiny.config("Walker2d-v4");
-        cfg.prediction = d3d_nn::diffusion::Prediction::X0;
-        std::fs::write(&walker, toml::to_string(&cfg).expect("toml")).expect("write");
+        let (data, walker, _) = dataset_and_x0_walker_config(dir.path());
         let sweep = |configs: &str| {
             format!(
                 "out = \"o\"\ndrop_rates = [0]\nseeds = [3]\n\

@@ -142,6 +142,8 @@ trait RunConfig: serde::de::DeserializeOwned {
     fn seed(&self) -> u64;
     fn set_seed(&mut self, seed: u64);
     fn set_steps(&mut self, steps: usize);
+    /// The preset's config for `env` (`algo` tells DeFog from DT).
+    fn from_preset(preset: Preset, env: &str, algo: Algo) -> Self;
     /// The saved config of a run folder.
     fn read_run(dir: &Path) -> Result<Self>;
     /// A --config file's own checks (validation, the algorithm it makes).
@@ -172,6 +174,9 @@ macro_rules! run_config_fields {
 impl RunConfig for D3dConfig {
     const WHAT: &'static str = "D3D";
     run_config_fields!();
+    fn from_preset(preset: Preset, env: &str, _: Algo) -> Self {
+        preset.config(env)
+    }
     fn read_run(dir: &Path) -> Result<Self> {
         Ok(read_config(dir)?)
     }
@@ -183,6 +188,9 @@ impl RunConfig for D3dConfig {
 impl RunConfig for DtConfig {
     const WHAT: &'static str = "DT/DeFog";
     run_config_fields!();
+    fn from_preset(preset: Preset, env: &str, algo: Algo) -> Self {
+        DtConfig::preset(preset, env, algo == Algo::Defog)
+    }
     fn read_run(dir: &Path) -> Result<Self> {
         Ok(d3d_nn::dt_train::read_config(dir)?)
     }
@@ -200,6 +208,9 @@ impl RunConfig for DtConfig {
 impl RunConfig for BcConfig {
     const WHAT: &'static str = "BC";
     run_config_fields!();
+    fn from_preset(preset: Preset, env: &str, _: Algo) -> Self {
+        BcConfig::preset(preset, env)
+    }
     fn read_run(dir: &Path) -> Result<Self> {
         Ok(d3d_nn::bc::read_config(dir)?)
     }
@@ -246,17 +257,11 @@ pub fn run_has_config(
     steps: Option<usize>,
 ) -> Result<bool> {
     match algo {
-        Algo::D3d => {
-            same_config::<D3dConfig>(algo, env, dir, config, seed, steps, || preset.config(env))
-        }
+        Algo::D3d => same_config::<D3dConfig>(algo, env, dir, config, preset, seed, steps),
         Algo::Dt | Algo::Defog => {
-            same_config::<DtConfig>(algo, env, dir, config, seed, steps, || {
-                DtConfig::preset(preset, env, algo == Algo::Defog)
-            })
+            same_config::<DtConfig>(algo, env, dir, config, preset, seed, steps)
         }
-        Algo::Bc => same_config::<BcConfig>(algo, env, dir, config, seed, steps, || {
-            BcConfig::preset(preset, env)
-        }),
+        Algo::Bc => same_config::<BcConfig>(algo, env, dir, config, preset, seed, steps),
     }
 }
 
@@ -265,31 +270,43 @@ fn same_config<C: RunConfig + serde::Serialize>(
     env: &str,
     dir: &Path,
     config: Option<&Path>,
+    preset: Preset,
     seed: u64,
     steps: Option<usize>,
-    from_preset: impl FnOnce() -> C,
 ) -> Result<bool> {
     let run = C::read_run(dir)?;
-    let mut want = match config {
-        Some(path) => {
-            read_config_file::<C>(algo, env, path).with_context(|| format!("{}", path.display()))?
-        }
-        None => from_preset(),
-    };
-    want.set_seed(seed);
+    let mut want = new_config::<C>(algo, env, config, preset, Some(seed))?;
     if let Some(s) = steps {
         want.set_steps(s);
     }
     Ok(toml::Value::try_from(&run)? == toml::Value::try_from(&want)?)
 }
 
+/// The config of a new run: the --config file, else the preset's (seed 0 unless given); a
+/// given seed replaces the file's.
+fn new_config<C: RunConfig>(
+    algo: Algo,
+    env: &str,
+    config: Option<&Path>,
+    preset: Preset,
+    seed: Option<u64>,
+) -> Result<C> {
+    let mut cfg = match config {
+        Some(path) => read_config_file::<C>(algo, env, path)
+            .with_context(|| format!("--config {}", path.display()))?,
+        None => C::from_preset(preset, env, algo),
+    };
+    if let Some(s) = seed {
+        cfg.set_seed(s);
+    } else if config.is_none() {
+        cfg.set_seed(0);
+    }
+    Ok(cfg)
+}
+
 /// The run's config on --resume (checked against --preset/--seed), else --config or the
 /// preset; then --steps and --seed.
-fn resolve_config<C: RunConfig>(
-    a: &TrainArgs,
-    spec: &EnvSpec,
-    from_preset: impl FnOnce(Preset) -> C,
-) -> Result<C> {
+fn resolve_config<C: RunConfig>(a: &TrainArgs, spec: &EnvSpec) -> Result<C> {
     let out = a.out.display();
     let resuming = a.resume && a.out.join(CONFIG_FILE).is_file();
     anyhow::ensure!(
@@ -320,17 +337,8 @@ fn resolve_config<C: RunConfig>(
         }
         cfg
     } else {
-        let mut cfg = match &a.config {
-            Some(path) => read_config_file::<C>(a.algo, &spec.id, path)
-                .with_context(|| format!("--config {}", path.display()))?,
-            None => from_preset(a.preset.unwrap_or(Preset::Cpu)),
-        };
-        if let Some(s) = a.seed {
-            cfg.set_seed(s);
-        } else if a.config.is_none() {
-            cfg.set_seed(0);
-        }
-        cfg
+        let preset = a.preset.unwrap_or(Preset::Cpu);
+        new_config(a.algo, &spec.id, a.config.as_deref(), preset, a.seed)?
     };
     if let Some(s) = a.steps {
         cfg.set_steps(s);
@@ -352,7 +360,7 @@ fn train_bar(name: &str, len: usize) -> Result<ProgressBar> {
 }
 
 fn d3d(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
-    let cfg: D3dConfig = resolve_config(a, spec, |p| p.config(&spec.id))?;
+    let cfg: D3dConfig = resolve_config(a, spec)?;
     // with x₀-prediction the stretched dims did no harm (docs/results.md, Walker2d expert)
     if cfg.normalizer == NormalizerKind::Cdf && cfg.prediction == Prediction::Epsilon {
         warn_narrow_dims(&a.dataset, ds);
@@ -403,8 +411,7 @@ fn warn_narrow_dims(path: &Path, ds: &Dataset) {
 }
 
 fn dt(a: &TrainArgs, spec: &EnvSpec, ds: &Dataset, device: tch::Device) -> Result<()> {
-    let defog = a.algo == Algo::Defog;
-    let cfg: DtConfig = resolve_config(a, spec, |p| DtConfig::preset(p, &spec.id, defog))?;
+    let cfg: DtConfig = resolve_config(a, spec)?;
     let name = a.algo.name();
     let bar = train_bar(name, cfg.train_steps + cfg.finetune_steps)?;
     let model = train_dt(&cfg, ds, &a.out, a.resume, device, &mut |p| {
@@ -436,7 +443,7 @@ fn bc(
     use_contact_forces: Option<bool>,
     device: tch::Device,
 ) -> Result<()> {
-    let cfg: BcConfig = resolve_config(a, spec, |p| BcConfig::preset(p, &spec.id))?;
+    let cfg: BcConfig = resolve_config(a, spec)?;
     let meta = PolicyMeta {
         env: spec.id.clone(),
         use_contact_forces,
