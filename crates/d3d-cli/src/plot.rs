@@ -273,10 +273,7 @@ pub(crate) fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
-    let dir = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let dir = d3d_core::fsx::folder_of(out);
     std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
     // draw into a temp file beside the target, then rename
     let tmp = d3d_core::fsx::temp_in(
