@@ -1413,8 +1413,8 @@ fn warn_other_configs(cells: &[(&str, String)]) {
         .map(|(name, want)| format!("{name} (the sweep's: {want})"))
         .collect();
     eprintln!(
-        "warning: trained with another config than the sweep gives them now, {} of its cells \
-         are kept as they are (delete a cell's folder to redo it with the sweep's): {}",
+        "warning: {} cell(s) kept as trained, with another config than the sweep gives now \
+         (delete a cell's folder to redo it with the sweep's): {}",
         cells.len(),
         list.join("; ")
     );
