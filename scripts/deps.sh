@@ -28,6 +28,22 @@ PY=${PYTHON:-python3}
 
 log() { printf '[deps] %s\n' "$*" >&2; }
 
+# Before a pip install of several GB: stop with one line if the disk cannot hold it, instead of
+# pip failing halfway ("No space left on device") with a half-made venv. $1: GiB needed, $2: what.
+# pip unpacks under $TMPDIR, so both its file system and .deps/'s must have the room.
+need_space() {
+    local gib=$1 what=$2 dir avail
+    for dir in "$DEPS" "${TMPDIR:-/tmp}"; do
+        avail=$(df -Pk "$dir" | awk 'NR == 2 {print $4}')
+        if [ "$avail" -lt $((gib * 1024 * 1024)) ]; then
+            log "error: $what needs about $gib GiB free while it installs; $dir has" \
+                "$(awk -v k="$avail" 'BEGIN {printf "%.2f", k / 1048576}') GiB free" \
+                "(df -h $dir): free some space and rerun"
+            exit 1
+        fi
+    done
+}
+
 fetch_wheel() { # name==version -> path of the wheel
     local spec=$1 name=${1%%==*}
     local norm=${name//-/_}
@@ -115,6 +131,7 @@ fi
 if [ "$what" = cuda ]; then
     CV=$DEPS/torch-cuda/venv
     if [ ! -e "$CV/.done" ]; then
+        need_space 8 "the full torch==2.13.0 (CUDA run-time) for make build-cuda"
         log "installing the full torch==2.13.0 (CUDA run-time, several GB) into $CV"
         rm -rf "$CV"
         "$PY" -m venv "$CV"
@@ -131,6 +148,8 @@ fi
 if [ "$what" = test ]; then
     RV=$DEPS/pyref
     if [ ! -e "$RV/.done" ]; then
+        # Measured 2026-12-18: 7.6 GiB at the peak (wheels unpacked beside the venv), 4.9 after.
+        need_space 8 "the test-only Python reference (.deps/pyref, with the full torch)"
         log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py, full torch) into $RV"
         rm -rf "$RV"
         "$PY" -m venv "$RV"
