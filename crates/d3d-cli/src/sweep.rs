@@ -1297,12 +1297,17 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     ))
 }
 
+/// "1 job", "2 jobs": a count with its noun, for the dry-run's lines.
+fn count(n: usize, noun: &str) -> String {
+    format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
+}
+
 fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     println!(
-        "sweep {}: {} cells, {} jobs, out {}",
+        "sweep {}: {}, {}, out {}",
         sw.file,
-        cells.len(),
-        jobs,
+        count(cells.len(), "cell"),
+        count(jobs, "job"),
         sw.out.display()
     );
     println!("{:<34} {:>14} {:>9}  cell", "status", "est. time", "memory");
@@ -1381,10 +1386,11 @@ fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
         }
     }
     println!(
-        "{n_done} done, {n_partial} partial, {n_todo} to do; estimated time ≈ {} with {jobs} \
-         jobs (speeds measured on one thread of a 2-core VM, sweep.rs `cost`; evaluation \
-         assumes full-length episodes, an upper bound)",
-        human_secs(est)
+        "{n_done} done, {n_partial} partial, {n_todo} to do; estimated time ≈ {} with {} \
+         (speeds measured on one thread of a 2-core VM, sweep.rs `cost`; evaluation assumes \
+         full-length episodes, an upper bound)",
+        human_secs(est),
+        count(jobs, "job")
     );
     if !factors.is_empty() {
         println!(
@@ -2582,9 +2588,12 @@ mod tests {
     }
 
     #[test]
-    fn time_formats() {
+    fn time_and_count_formats() {
         assert_eq!(human_secs(42.4), "42 s");
         assert_eq!(human_secs(125.0), "2 min 05 s");
         assert_eq!(human_secs(3.0 * 3600.0 + 300.0), "3 h 05 min");
+        assert_eq!(count(1, "job"), "1 job");
+        assert_eq!(count(2, "job"), "2 jobs");
+        assert_eq!(count(0, "cell"), "0 cells");
     }
 }
