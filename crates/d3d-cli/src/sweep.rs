@@ -749,6 +749,7 @@ fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
 // ---------------------------------------------------------------------------------------------
 // Cells and their status
 
+#[derive(Clone)]
 struct Cell {
     /// `<env>/<dataset>/<label>/seed<S>`, `<env>/<label>` for a frozen policy, or
     /// `<env>/<dataset>/<label>/pretrained` for a run given in `runs`.
@@ -1104,7 +1105,10 @@ impl Calibration {
     /// Reads `OUT/sweep.jsonl` (none, or lines that do not parse: no ratios from them). A
     /// phase counts only when both its ends are logged by the same `d3d sweep` process: a
     /// train phase from its `start` to the cell's eval `start` (a resumed one only with its
-    /// `from_step`), an eval from its `start` to `done`. Cells not in `cells` are skipped.
+    /// `from_step`), an eval from its `start` to `done`. Besides `cells`, the log's other
+    /// trained cells of this sweep's tasks and labels count too ([`logged_cell`]: another
+    /// seed or dataset, as a subset sweep into the same `out` leaves them); the rest are
+    /// skipped.
     fn read(sw: &Sweep, cells: &[Cell]) -> Calibration {
         let n = sw.algos.len();
         let mut cal = Calibration {
@@ -1114,9 +1118,9 @@ impl Calibration {
         let Ok(text) = std::fs::read_to_string(sw.out.join("sweep.jsonl")) else {
             return cal;
         };
-        // cell index -> (train start time, steps trained from), eval start time
-        let mut train_open: std::collections::HashMap<usize, (f64, usize)> = Default::default();
-        let mut eval_open: std::collections::HashMap<usize, f64> = Default::default();
+        // cell name -> (train start time, steps trained from), eval start time
+        let mut train_open: std::collections::HashMap<String, (f64, usize)> = Default::default();
+        let mut eval_open: std::collections::HashMap<String, f64> = Default::default();
         for line in text.lines() {
             let Ok(e) = serde_json::from_str::<serde_json::Value>(line) else {
                 continue;
@@ -1129,13 +1133,13 @@ impl Calibration {
                 eval_open.clear();
                 continue;
             }
-            let Some(i) = e["cell"]
-                .as_str()
-                .and_then(|name| cells.iter().position(|c| c.name == name))
-            else {
+            let Some(name) = e["cell"].as_str() else {
                 continue;
             };
-            let cell = &cells[i];
+            let in_sweep = cells.iter().find(|c| c.name == name).cloned();
+            let Some(cell) = in_sweep.or_else(|| logged_cell(sw, name)) else {
+                continue;
+            };
             match (event, e["phase"].as_str()) {
                 ("start", Some("train")) => {
                     let from = if e["resume"].as_bool() == Some(true) {
@@ -1144,30 +1148,30 @@ impl Calibration {
                         Some(0)
                     };
                     match from {
-                        Some(from) => train_open.insert(i, (time, from)),
-                        None => train_open.remove(&i),
+                        Some(from) => train_open.insert(name.to_string(), (time, from)),
+                        None => train_open.remove(name),
                     };
                 }
                 ("start", Some("eval")) => {
-                    if let Some((t0, from)) = train_open.remove(&i) {
-                        let steps = target_steps(sw, cell).saturating_sub(from);
-                        let table = train_secs(sw, cell, steps);
+                    if let Some((t0, from)) = train_open.remove(name) {
+                        let steps = target_steps(sw, &cell).saturating_sub(from);
+                        let table = train_secs(sw, &cell, steps);
                         if steps > 0 && time > t0 {
                             cal.train[cell.algo].push((time - t0) / table);
                         }
                     }
-                    eval_open.insert(i, time);
+                    eval_open.insert(name.to_string(), time);
                 }
                 ("done", _) => {
-                    if let Some(t0) = eval_open.remove(&i) {
+                    if let Some(t0) = eval_open.remove(name) {
                         if time > t0 {
-                            cal.eval[cell.algo].push((time - t0) / eval_secs(sw, cell));
+                            cal.eval[cell.algo].push((time - t0) / eval_secs(sw, &cell));
                         }
                     }
                 }
                 ("failed", _) => {
-                    train_open.remove(&i);
-                    eval_open.remove(&i);
+                    train_open.remove(name);
+                    eval_open.remove(name);
                 }
                 _ => {}
             }
@@ -1193,6 +1197,36 @@ impl Calibration {
             0.5 * (last[m - 1] + last[m])
         })
     }
+}
+
+/// A trained cell named in `OUT/sweep.jsonl` that this sweep's [`cells`] do not list, for the
+/// calibration only: `<env>/<dataset>/<label>/seed<S>` with `env` one of this sweep's tasks
+/// and `label` one of its trained algo entries (the same label in the same `out` is taken for
+/// the same algo and preset, as a cell's folder is). Its steps come from its own run's
+/// config.toml (`target_steps`); any other name gives `None`.
+fn logged_cell(sw: &Sweep, name: &str) -> Option<Cell> {
+    let [env, dataset, label, seed] = name.split('/').collect::<Vec<_>>()[..] else {
+        return None;
+    };
+    let seed: u64 = seed.strip_prefix("seed")?.parse().ok()?;
+    let task = sw.tasks.iter().position(|t| t.env == env)?;
+    let algo = sw
+        .algos
+        .iter()
+        .position(|a| a.label == label && a.trains())?;
+    Some(Cell {
+        name: name.to_string(),
+        dir: sw.out.join(name),
+        run: None,
+        task,
+        dataset: sw.tasks[task]
+            .datasets
+            .iter()
+            .position(|d| d.name == dataset),
+        algo,
+        seed: Some(seed),
+        train_seed: Some(seed),
+    })
 }
 
 /// Estimated peak memory of a cell, bytes (the module doc: "Parallel cells and memory").
@@ -2506,6 +2540,7 @@ mod tests {
     /// The estimate's factors come only from phases logged whole by one `d3d sweep` (a new
     /// `sweep` event drops what was open, a resumed train start counts only with its
     /// `from_step`), as measured ÷ table time, and scale a cell's estimate by their median.
+    /// Logged cells the sweep does not list count when their task and label are the sweep's.
     #[test]
     fn calibration_uses_whole_logged_phases() {
         let dir = tempfile::tempdir().expect("tmp");
@@ -2527,12 +2562,16 @@ mod tests {
         assert_eq!(cells[0].name, name(0));
         let (train, eval) = (train_secs(&sw, &cells[0], 300), eval_secs(&sw, &cells[0]));
         let train_200 = train_secs(&sw, &cells[0], 200);
-        let ev = |event: &str, seed: u64, time: f64, extra: serde_json::Value| {
-            let mut v = serde_json::json!({"event": event, "cell": name(seed), "time": time});
+        // one log line: `extra`'s keys beside the event, cell and time
+        let other = |cell: &str, event: &str, time: f64, extra: serde_json::Value| {
+            let mut v = serde_json::json!({"event": event, "cell": cell, "time": time});
             for (k, x) in extra.as_object().expect("object") {
                 v[k] = x.clone();
             }
             v.to_string()
+        };
+        let ev = |event: &str, seed: u64, time: f64, extra: serde_json::Value| {
+            other(&name(seed), event, time, extra)
         };
         let start_train = |seed, t, resume: bool, from: Option<u64>| {
             let extra = serde_json::json!({"phase": "train", "resume": resume, "from_step": from});
@@ -2540,6 +2579,9 @@ mod tests {
         };
         let start_eval = |seed, t| ev("start", seed, t, serde_json::json!({"phase": "eval"}));
         let done = |seed, t| ev("done", seed, t, serde_json::json!({}));
+        let train_phase = serde_json::json!({"phase": "train", "resume": false});
+        let eval_phase = serde_json::json!({"phase": "eval"});
+        let none = || serde_json::json!({});
         let lines = [
             r#"{"event":"sweep","time":0.0}"#.to_string(),
             // seed 0: trained in one go at twice the table's time, evaluated at 3×
@@ -2560,18 +2602,34 @@ mod tests {
             "not json".to_string(),
             ev("start", 9, 5000.0, serde_json::json!({"phase": "train"})),
         ];
+        // Cells this sweep does not list: seed 7 of another dataset (a subset sweep's earlier
+        // cell) counts, at 2.5× / 6×; another task or another label does not.
+        let whole = |cell: &str, t0: f64, train_x: f64, eval_x: f64| {
+            let t1 = t0 + train_x * train;
+            [
+                other(cell, "start", t0, train_phase.clone()),
+                other(cell, "start", t1, eval_phase.clone()),
+                other(cell, "done", t1 + eval_x * eval, none()),
+            ]
+        };
+        let lines: Vec<String> = lines
+            .into_iter()
+            .chain(whole("Hopper-v4/b/D3D/seed7", 6000.0, 2.5, 6.0))
+            .chain(whole("Walker2d-v4/a/D3D/seed0", 7000.0, 9.0, 9.0))
+            .chain(whole("Hopper-v4/a/DT/seed0", 8000.0, 9.0, 9.0))
+            .collect();
         std::fs::write(out.join("sweep.jsonl"), lines.join("\n")).expect("write");
         let cal = Calibration::read(&sw, &cells);
         let close = |a: &[f64], b: &[f64]| {
             a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
         };
-        assert!(close(&cal.train[0], &[2.0, 1.5]), "{:?}", cal.train);
-        assert!(close(&cal.eval[0], &[3.0, 5.0]), "{:?}", cal.eval);
+        assert!(close(&cal.train[0], &[2.0, 1.5, 2.5]), "{:?}", cal.train);
+        assert!(close(&cal.eval[0], &[3.0, 5.0, 6.0]), "{:?}", cal.eval);
         let f_train = cal.factor(0, Phase::Train).expect("train factor");
         let f_eval = cal.factor(0, Phase::Eval).expect("eval factor");
-        assert!((f_train - 1.75).abs() < 1e-9 && (f_eval - 4.0).abs() < 1e-9);
+        assert!((f_train - 2.0).abs() < 1e-9 && (f_eval - 5.0).abs() < 1e-9);
         let est = time_estimate(&sw, &cells[1], &Status::Todo, &cal);
-        assert!((est - (1.75 * train + 4.0 * eval)).abs() < 1e-6, "{est}");
+        assert!((est - (2.0 * train + 5.0 * eval)).abs() < 1e-6, "{est}");
         // no log: the table's time
         std::fs::remove_file(out.join("sweep.jsonl")).expect("rm");
         let none = Calibration::read(&sw, &cells);
