@@ -113,12 +113,16 @@
 //! marked `*` in the listing. The eval part is an upper bound (episodes that fall end before
 //! the limit). Total steps come from the run's config.toml, else from the preset.
 //!
-//! The table is one machine on one day; the cells this sweep already ran say how fast this
+//! The table is one machine on one day; the cells already run into `out` say how fast this
 //! machine is ([`Calibration`]). From `sweep.jsonl`, each cell that was trained in one go (or
 //! resumed from a logged step) and went on to its evaluation gives a train-phase ratio
 //! measured ÷ table time, each evaluation that ended `done` an eval-phase ratio; an algo
 //! entry's train and eval times are then scaled by the median of its last 3 ratios of that
-//! phase (the listing prints the factors). Entries with none keep the table's time.
+//! phase (the listing prints the factors). Entries with none keep the table's time. Those cells
+//! are this sweep's and any other of its tasks and labels in the log (a subset sweep's other
+//! seeds and datasets). A phase counts only when one sweep process logged both its ends: a new
+//! sweep's start drops the phases still open, so two sweeps run side by side into one `out`
+//! leave few whole phases.
 //!
 //! # Results
 //! After the cells (also when all were skipped, and when some failed): `<out>/results.md`, one
