@@ -82,9 +82,10 @@
 //! trained one with `--resume`, which continues from the run's last checkpoint (or returns at
 //! once when training had finished), then evaluated. Children get `PR_SET_PDEATHSIG`
 //! (SIGKILL) on Linux, so a killed sweep leaves no orphan trainers behind. Every event is a
-//! JSON line in `<out>/sweep.jsonl`: `sweep` (the start: cells, jobs, pid), `skip`, `start`
-//! (one per child process: `phase` train or eval, `pid`, `resume`), `wait_memory`, `done`
-//! (`seconds` of the cell), `failed` (`phase`, `seconds`, `error`: the log's last error line).
+//! JSON line in `<out>/sweep.jsonl`, with `time` and its sweep's `sweep_id`: `sweep` (the
+//! start: cells, jobs, pid), `skip`, `start` (one per child process: `phase` train or eval,
+//! `pid`, `resume`), `wait_memory`, `done` (`seconds` of the cell), `failed` (`phase`,
+//! `seconds`, `error`: the log's last error line).
 //!
 //! # Parallel cells and memory
 //! Up to `jobs` cells run at once, and a cell starts only when its estimated peak memory fits:
@@ -120,9 +121,9 @@
 //! entry's train and eval times are then scaled by the median of its last 3 ratios of that
 //! phase (the listing prints the factors). Entries with none keep the table's time. Those cells
 //! are this sweep's and any other of its tasks and labels in the log (a subset sweep's other
-//! seeds and datasets). A phase counts only when one sweep process logged both its ends: a new
-//! sweep's start drops the phases still open, so two sweeps run side by side into one `out`
-//! leave few whole phases.
+//! seeds and datasets). A phase counts only when one sweep process logged both its ends (each
+//! event carries its sweep's `sweep_id`, `<pid>@<unix ms>`), so sweeps run side by side into
+//! one `out` calibrate too, and a cell that a killed sweep left is timed only from its restart.
 //!
 //! # Results
 //! After the cells (also when all were skipped, and when some failed): `<out>/results.md`, one
@@ -1107,9 +1108,10 @@ const CALIBRATION_LAST: usize = 3;
 
 impl Calibration {
     /// Reads `OUT/sweep.jsonl` (none, or lines that do not parse: no ratios from them). A
-    /// phase counts only when both its ends are logged by the same `d3d sweep` process: a
-    /// train phase from its `start` to the cell's eval `start` (a resumed one only with its
-    /// `from_step`), an eval from its `start` to `done`. Besides `cells`, the log's other
+    /// phase counts only when both its ends are logged by the same `d3d sweep` process (the
+    /// same `sweep_id`; lines without one: no `sweep` event between them): a train phase from
+    /// its `start` to the cell's eval `start` (a resumed one only with its `from_step`), an
+    /// eval from its `start` to `done`. Besides `cells`, the log's other
     /// trained cells of this sweep's tasks and labels count too ([`logged_cell`]: another
     /// seed or dataset, as a subset sweep into the same `out` leaves them); the rest are
     /// skipped.
@@ -1122,9 +1124,11 @@ impl Calibration {
         let Ok(text) = std::fs::read_to_string(sw.out.join("sweep.jsonl")) else {
             return cal;
         };
-        // cell name -> (train start time, steps trained from), eval start time
-        let mut train_open: std::collections::HashMap<String, (f64, usize)> = Default::default();
-        let mut eval_open: std::collections::HashMap<String, f64> = Default::default();
+        // cell name -> (train start time, steps trained from, sweep id), (eval start time,
+        // sweep id); an end pairs only with a start of the same sweep id
+        type Open<T> = std::collections::HashMap<String, (T, Option<String>)>;
+        let mut train_open: Open<(f64, usize)> = Default::default();
+        let mut eval_open: Open<f64> = Default::default();
         for line in text.lines() {
             let Ok(e) = serde_json::from_str::<serde_json::Value>(line) else {
                 continue;
@@ -1132,9 +1136,11 @@ impl Calibration {
             let (Some(event), Some(time)) = (e["event"].as_str(), e["time"].as_f64()) else {
                 continue;
             };
+            let id = e["sweep_id"].as_str().map(str::to_string);
             if event == "sweep" {
-                train_open.clear();
-                eval_open.clear();
+                // lines without an id (logs before it): a new sweep ends what was open
+                train_open.retain(|_, (_, open_id)| open_id.is_some());
+                eval_open.retain(|_, (_, open_id)| open_id.is_some());
                 continue;
             }
             let Some(name) = e["cell"].as_str() else {
@@ -1152,22 +1158,26 @@ impl Calibration {
                         Some(0)
                     };
                     match from {
-                        Some(from) => train_open.insert(name.to_string(), (time, from)),
+                        Some(from) => train_open.insert(name.to_string(), ((time, from), id)),
                         None => train_open.remove(name),
                     };
                 }
                 ("start", Some("eval")) => {
-                    if let Some((t0, from)) = train_open.remove(name) {
+                    let start = train_open
+                        .remove(name)
+                        .filter(|(_, open_id)| *open_id == id);
+                    if let Some(((t0, from), _)) = start {
                         let steps = target_steps(sw, &cell).saturating_sub(from);
                         let table = train_secs(sw, &cell, steps);
                         if steps > 0 && time > t0 {
                             cal.train[cell.algo].push((time - t0) / table);
                         }
                     }
-                    eval_open.insert(name.to_string(), time);
+                    eval_open.insert(name.to_string(), (time, id));
                 }
                 ("done", _) => {
-                    if let Some(t0) = eval_open.remove(name) {
+                    let start = eval_open.remove(name).filter(|(_, open_id)| *open_id == id);
+                    if let Some((t0, _)) = start {
                         if time > t0 {
                             cal.eval[cell.algo].push((time - t0) / eval_secs(sw, &cell));
                         }
@@ -1505,6 +1515,9 @@ struct Failure {
 struct EventLog {
     file: std::fs::File,
     path: PathBuf,
+    /// `<pid>@<unix ms>` of this sweep process, on every event (`sweep_id`): which sweep
+    /// logged a line, when several run side by side into one `out` ([`Calibration`]).
+    id: String,
 }
 
 impl EventLog {
@@ -1514,9 +1527,13 @@ impl EventLog {
             .append(true)
             .open(path)
             .with_context(|| format!("cannot open {}", path.display()))?;
+        let ms = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis());
         Ok(Self {
             file,
             path: path.to_path_buf(),
+            id: format!("{}@{ms}", std::process::id()),
         })
     }
 
@@ -1535,6 +1552,7 @@ impl EventLog {
                 serde_json::json!((time * 1000.0).round() / 1000.0),
             );
             m.insert("event".into(), event.into());
+            m.insert("sweep_id".into(), self.id.as_str().into());
             if let Some(c) = cell {
                 m.insert("cell".into(), c.into());
             }
@@ -2616,24 +2634,55 @@ mod tests {
                 other(cell, "done", t1 + eval_x * eval, none()),
             ]
         };
+        // Lines with a sweep_id pair only within one sweep: sweep B starting beside sweep A
+        // leaves A's cell whole (3× / 7×); a cell sweep A left, evaluated by sweep C, gives
+        // C's eval (8×) but no train phase.
+        let by = |id: &str, line: String| {
+            let mut v: serde_json::Value = serde_json::from_str(&line).expect("json");
+            v["sweep_id"] = id.into();
+            v.to_string()
+        };
+        let sweep = |id: &str, t: f64| by(id, format!(r#"{{"event":"sweep","time":{t}}}"#));
+        let (a5, a6) = ("Hopper-v4/c/D3D/seed5", "Hopper-v4/c/D3D/seed6");
+        let t5 = 9000.0 + 3.0 * train;
+        let ided = [
+            sweep("A", 9000.0),
+            by("A", other(a5, "start", 9000.0, train_phase.clone())),
+            by("A", other(a6, "start", 9000.0, train_phase.clone())),
+            sweep("B", 9001.0),
+            by("A", other(a5, "start", t5, eval_phase.clone())),
+            by("A", other(a5, "done", t5 + 7.0 * eval, none())),
+            sweep("C", 20000.0),
+            by("C", other(a6, "start", 20001.0, eval_phase.clone())),
+            by("C", other(a6, "done", 20001.0 + 8.0 * eval, none())),
+        ];
         let lines: Vec<String> = lines
             .into_iter()
             .chain(whole("Hopper-v4/b/D3D/seed7", 6000.0, 2.5, 6.0))
             .chain(whole("Walker2d-v4/a/D3D/seed0", 7000.0, 9.0, 9.0))
             .chain(whole("Hopper-v4/a/DT/seed0", 8000.0, 9.0, 9.0))
+            .chain(ided)
             .collect();
         std::fs::write(out.join("sweep.jsonl"), lines.join("\n")).expect("write");
         let cal = Calibration::read(&sw, &cells);
         let close = |a: &[f64], b: &[f64]| {
             a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9)
         };
-        assert!(close(&cal.train[0], &[2.0, 1.5, 2.5]), "{:?}", cal.train);
-        assert!(close(&cal.eval[0], &[3.0, 5.0, 6.0]), "{:?}", cal.eval);
+        assert!(
+            close(&cal.train[0], &[2.0, 1.5, 2.5, 3.0]),
+            "{:?}",
+            cal.train
+        );
+        assert!(
+            close(&cal.eval[0], &[3.0, 5.0, 6.0, 7.0, 8.0]),
+            "{:?}",
+            cal.eval
+        );
         let f_train = cal.factor(0, Phase::Train).expect("train factor");
         let f_eval = cal.factor(0, Phase::Eval).expect("eval factor");
-        assert!((f_train - 2.0).abs() < 1e-9 && (f_eval - 5.0).abs() < 1e-9);
+        assert!((f_train - 2.5).abs() < 1e-9 && (f_eval - 7.0).abs() < 1e-9);
         let est = time_estimate(&sw, &cells[1], &Status::Todo, &cal);
-        assert!((est - (2.0 * train + 5.0 * eval)).abs() < 1e-6, "{est}");
+        assert!((est - (2.5 * train + 7.0 * eval)).abs() < 1e-6, "{est}");
         // no log: the table's time
         std::fs::remove_file(out.join("sweep.jsonl")).expect("rm");
         let none = Calibration::read(&sw, &cells);
