@@ -1111,10 +1111,9 @@ impl Calibration {
     /// phase counts only when both its ends are logged by the same `d3d sweep` process (the
     /// same `sweep_id`; lines without one: no `sweep` event between them): a train phase from
     /// its `start` to the cell's eval `start` (a resumed one only with its `from_step`), an
-    /// eval from its `start` to `done`. Besides `cells`, the log's other
-    /// trained cells of this sweep's tasks and labels count too ([`logged_cell`]: another
-    /// seed or dataset, as a subset sweep into the same `out` leaves them); the rest are
-    /// skipped.
+    /// eval from its `start` to `done`. Besides `cells`, the log's other trained cells of this
+    /// sweep's tasks and labels count too ([`logged_cell`]: another seed or dataset, as a
+    /// subset sweep into the same `out` leaves them); the rest are skipped.
     fn read(sw: &Sweep, cells: &[Cell]) -> Calibration {
         let n = sw.algos.len();
         let mut cal = Calibration {
@@ -1313,10 +1312,9 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     };
     let report = report(&sw, &cells)?;
     println!(
-        "results: {} ({} table{}), {}",
+        "results: {} ({}), {}",
         sw.out.join("results.md").display(),
-        report.tables.len(),
-        if report.tables.len() == 1 { "" } else { "s" },
+        count(report.tables.len(), "table"),
         sw.out.join("results.json").display()
     );
     if failures.is_empty() {
@@ -1345,7 +1343,7 @@ pub fn run(args: &SweepArgs) -> Result<()> {
     ))
 }
 
-/// "1 job", "2 jobs": a count with its noun, for the dry-run's lines.
+/// "1 job", "2 jobs": a count with its noun, for the sweep's stdout lines.
 fn count(n: usize, noun: &str) -> String {
     format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
 }
@@ -2559,10 +2557,11 @@ mod tests {
         );
     }
 
-    /// The estimate's factors come only from phases logged whole by one `d3d sweep` (a new
-    /// `sweep` event drops what was open, a resumed train start counts only with its
-    /// `from_step`), as measured ÷ table time, and scale a cell's estimate by their median.
-    /// Logged cells the sweep does not list count when their task and label are the sweep's.
+    /// The estimate's factors come only from phases logged whole by one `d3d sweep` (lines
+    /// with a `sweep_id` pair within that id; for lines without one a new `sweep` event drops
+    /// what was open; a resumed train start counts only with its `from_step`), as measured ÷
+    /// table time, and scale a cell's estimate by their median. Logged cells the sweep does
+    /// not list count when their task and label are the sweep's.
     #[test]
     fn calibration_uses_whole_logged_phases() {
         let dir = tempfile::tempdir().expect("tmp");
