@@ -424,6 +424,10 @@ mod tests {
     fn critic_fits_a_fixed_bandit_and_actor_climbs_it() {
         // One-step task: r = -(a - 0.5)^2, every transition terminal, so Q(s, a) = r and the
         // best action is 0.5. After training, the critic's error is small and π(s) ≈ 0.5.
+        // One libtorch thread, as the integration tests pin it: parallel tests in this
+        // process change the global count (`with_threads_for`), and with it the float order
+        // (this test once ended at π(s) = 0.617 in a full CI run).
+        tch::set_num_threads(1);
         let mut rng = rng(0);
         let mut buf = ReplayBuffer::new(1, 1, 10_000);
         for _ in 0..2000 {
