@@ -6,7 +6,7 @@
 //! holding, and the action error against the dataset's a_t of f_φ(s_t, s_{t+1}) with the true
 //! and with the planned s_{t+1}: a plan worse than holding, or f_φ good on true pairs but not on
 //! planned ones, is a model that cannot control (e.g. the `cdf` normalizer on a dimension whose
-//! values sit in a tiny range, docs/results.md "Walker2d-v4 — expert").
+//! values sit in a tiny range, docs/notes/d3d-walker2d-diagnosis.md).
 //!
 //!   cargo run --release -p d3d-cli --example plan_check -- RUN_DIR DATASET.hdf5 [WINDOWS [SAMPLER [GUIDANCE_W]]]
 //!

@@ -330,7 +330,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     use tch::{Kind, Tensor};
     anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
     d3d_nn::set_threads(args.threads);
-    let dev = crate::train_online::parse_device(&args.device)?;
+    let dev = d3d_algos::runtime::parse_device(&args.device)?;
     let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
         .context("--env")?
         .spec()

@@ -8,7 +8,7 @@
 //! truncated).
 //!
 //! Same arrays on every x86-64 CPU, not only on one machine: `run` pins MKL's code path
-//! ([`crate::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a batched policy
+//! ([`d3d_algos::runtime::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a batched policy
 //! forward that differs in its last bit changes the rollouts from there on (Hopper expert, 1M
 //! transitions, seed 0: 1,017 episodes on the machine of docs/datasets.md's first table, 1,019
 //! on a 2-core AMD EPYC with AVX2 only, 2026-12-17). Its cost here is noise: 100k Hopper expert
@@ -192,7 +192,7 @@ fn collect_one(
 }
 
 pub fn run(args: &CollectArgs) -> Result<()> {
-    crate::pin_mkl_path();
+    d3d_algos::runtime::pin_mkl_path();
     let threads = match args.threads {
         0 => crate::cores(),
         n => n,
@@ -247,7 +247,8 @@ fn collect(args: &CollectArgs) -> Result<()> {
     let mut dims = (spec.obs_dim, spec.act_dim, 0, 0);
     for (j, name) in parts.iter().enumerate() {
         bar.set_message(format!("{} {name}", args.env));
-        let path = crate::eval::resolve_policy(name, &args.env)
+        let path = d3d_algos::policies::resolve_policy(name, &args.env)
+            .map(d3d_algos::policies::PolicyChoice::into_path)
             .with_context(|| format!("--policy {name}"))?;
         let policy = path
             .as_deref()
@@ -295,7 +296,7 @@ fn collect(args: &CollectArgs) -> Result<()> {
         "d3d_version".to_string(),
         MetaValue::Str(env!("CARGO_PKG_VERSION").to_string()),
     );
-    if let Some(v) = crate::mkl_cbwr() {
+    if let Some(v) = d3d_algos::runtime::mkl_cbwr() {
         meta.insert("mkl_cbwr".to_string(), MetaValue::Str(v));
     }
     if let Some(c) = args.use_contact_forces {

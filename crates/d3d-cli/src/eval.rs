@@ -1,31 +1,22 @@
-//! `d3d envs` and `d3d eval`: a policy run under the RDMDP frame-drop protocol (paper eq. 1-2)
-//! through the batched evaluator (the episodes of one setting run together, one network batch
-//! per step), with a table and JSON per drop rate: returns, mean ± 95% CI, D4RL normalized
-//! mean ± CI, observed drop fraction, longest dropped run and the substitution error.
-//! Baseline policies (frozen TD3, random) see the last received observation when a frame is
-//! dropped (`hold`). `--run DIR` evaluates a trained D3D run folder (Algorithm 1) with each
-//! `--estimation` mode (iterative, direct, hold) at each drop rate, or a DT / DeFog run folder
-//! (last received observation; DeFog also sees the drop span). MKL's code path is pinned
-//! ([`crate::pin_mkl_path`], `mkl_cbwr` in the JSON), so a score does not depend on which
-//! x86-64 CPU ran it.
+//! `d3d envs` and `d3d eval`: flags to an evaluation under the RDMDP frame-drop protocol
+//! (paper eq. 1-2) through d3d-algos' [`evaluate`]: a policy (frozen TD3, random), or a run
+//! folder of any registered algorithm (`--run DIR`: D3D with each `--estimation` mode, the
+//! others holding the last received observation), at each drop rate; a table, and with
+//! `--json` the [`d3d_algos::EvalReport`]. MKL's code path is pinned
+//! ([`d3d_algos::runtime::pin_mkl_path`], `mkl_cbwr` in the JSON), so a score does not depend
+//! on which x86-64 CPU ran it.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use d3d_core::planning::{D3dAgent, Estimation};
-use d3d_core::{
-    run_episodes, Agent, DropConfig, DropModel, EnvSpec, FrameDrop, HoldLast, RandomAgent,
-    SettingResult,
-};
-use d3d_mujoco::{EnvOptions, MujocoTask};
-use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
+use d3d_algos::evaluate::{evaluate, EnvBinding, EvalProgress, EvalSpec, LoadOptions, LoadedAgent};
+use d3d_algos::policies::{resolve_policy, PolicyChoice};
+use d3d_algos::{algo_of, runtime};
+use d3d_core::{DropModel, Estimation, SettingResult};
+use d3d_mujoco::EnvOptions;
 use d3d_nn::diffusion::{Sampler, WarmStartConfig};
-use d3d_nn::dt::{DtAgent, DtModel};
-use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
-
-use crate::train::Algo;
 
 #[derive(Args)]
 pub struct EnvsArgs {
@@ -65,78 +56,6 @@ pub enum DropModelArg {
     GilbertElliott,
 }
 
-/// How D3D replaces a dropped frame (paper §III-C).
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
-pub enum EstimationArg {
-    /// s_{t+1} of the plan made at the previous step (real or estimated).
-    Iterative,
-    /// s_{τ+d} of the plan made at the last real state (regenerated past its end).
-    Direct,
-    /// The last received observation.
-    Hold,
-}
-
-impl From<EstimationArg> for Estimation {
-    fn from(e: EstimationArg) -> Self {
-        match e {
-            EstimationArg::Iterative => Estimation::Iterative,
-            EstimationArg::Direct => Estimation::Direct,
-            EstimationArg::Hold => Estimation::Hold,
-        }
-    }
-}
-
-/// Where the shipped policies are: `$D3D_POLICIES`, else `policies/` of the source tree the
-/// binary was built from, else `policies/` above the executable.
-fn policies_dir() -> PathBuf {
-    if let Some(d) = std::env::var_os("D3D_POLICIES") {
-        return PathBuf::from(d);
-    }
-    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../policies");
-    if built.is_dir() {
-        return built;
-    }
-    std::env::current_exe()
-        .ok()
-        .and_then(|exe| {
-            exe.ancestors()
-                .skip(1)
-                .take(4)
-                .map(|a| a.join("policies"))
-                .find(|p| p.is_dir())
-        })
-        .unwrap_or(built)
-}
-
-/// `--policy`: `random` (`None`), a shipped level (`expert`, `medium`) of the env, or a policy
-/// file (not checked here). A level the env does not ship is an error naming the envs that
-/// ship it (or, for an unknown env, the known IDs).
-pub(crate) fn resolve_policy(policy: &str, env: &str) -> Result<Option<PathBuf>> {
-    let level = |dir: &Path, env: &str| dir.join(env).join(format!("{policy}.safetensors"));
-    match policy {
-        "random" => Ok(None),
-        "expert" | "medium" => {
-            let dir = policies_dir();
-            let path = level(&dir, env);
-            if path.is_file() {
-                return Ok(Some(path));
-            }
-            // an unknown ID is the likelier mistake: say that first
-            d3d_mujoco::make(env, &EnvOptions::default())?;
-            let shipped: Vec<_> = d3d_mujoco::env_ids()
-                .filter(|e| level(&dir, e).is_file())
-                .collect();
-            anyhow::bail!(
-                "no shipped {policy} policy for {env} ({} has none; shipped for: {}); give a \
-                 policy file instead",
-                dir.display(),
-                shipped.join(", ")
-            )
-        }
-        path => Ok(Some(PathBuf::from(path))),
-    }
-}
-
 /// Drop-protocol flags shared by every command that evaluates under drops.
 #[derive(Args, Clone)]
 pub struct DropArgs {
@@ -149,6 +68,16 @@ pub struct DropArgs {
     /// Gilbert–Elliott mean burst length L (≥ 1, and ≥ μ/(1−μ)).
     #[arg(long, default_value_t = 4.0)]
     pub burst_length: f64,
+}
+
+impl DropModelArg {
+    /// The drop model's name in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            DropModelArg::Bernoulli => "bernoulli",
+            DropModelArg::GilbertElliott => "gilbertelliott",
+        }
+    }
 }
 
 impl DropArgs {
@@ -204,17 +133,13 @@ pub struct EvalArgs {
     /// cpu, cuda, cuda:N or auto.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// A run folder of `d3d train` (D3D, DT, DeFog or BC) to evaluate instead of --policy.
+    /// A run folder of any registered algorithm (`d3d train`: D3D, DT, DeFog, BC;
+    /// `d3d train-online td3`: its last policy checkpoint on disk) to evaluate instead of --policy.
     #[arg(long, conflicts_with = "policy")]
     run: Option<PathBuf>,
     /// D3D with --run: comma-separated estimation modes, each evaluated at every drop rate.
-    #[arg(
-        long,
-        value_enum,
-        value_delimiter = ',',
-        default_value = "iterative,direct,hold"
-    )]
-    estimation: Vec<EstimationArg>,
+    #[arg(long, value_delimiter = ',', default_value = "iterative,direct,hold")]
+    estimation: Vec<Estimation>,
     /// D3D with --run: the normalized return R(τ) to condition on, in [0, 1.5] (the run's
     /// config: 0.9).
     #[arg(long)]
@@ -246,37 +171,29 @@ fn parse_warm_start(text: &str) -> Result<WarmStartArg, String> {
         .map_err(|e| format!("{e} or off"))
 }
 
-/// The episodes' envs of one drop setting.
-fn make_envs(
-    env_id: &str,
-    opts: &EnvOptions,
-    model: &DropModel,
-    seed: u64,
-    n: usize,
-) -> Result<Vec<FrameDrop<Box<dyn MujocoTask>>>> {
-    (0..n)
-        .map(|_| {
-            let env = d3d_mujoco::make(env_id, opts)?;
-            Ok(FrameDrop::new(
-                env,
-                DropConfig {
-                    model: model.clone(),
-                    seed,
-                },
-            )?)
-        })
-        .collect()
+/// A progress bar over env steps, its message the setting that runs.
+struct Bar(ProgressBar);
+
+impl Bar {
+    fn new(len: usize) -> Result<Self> {
+        let bar = ProgressBar::new(len as u64);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
+            )?
+            .progress_chars("=> "),
+        );
+        Ok(Self(bar))
+    }
 }
 
-fn progress_bar(len: usize) -> Result<ProgressBar> {
-    let bar = ProgressBar::new(len as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
-        )?
-        .progress_chars("=> "),
-    );
-    Ok(bar)
+impl EvalProgress for Bar {
+    fn setting(&mut self, what: &str) {
+        self.0.set_message(what.to_string());
+    }
+    fn steps(&mut self, n: usize) {
+        self.0.inc(n as u64);
+    }
 }
 
 /// The table of results, one row per setting.
@@ -303,361 +220,70 @@ fn print_results(results: &[SettingResult]) {
     }
 }
 
-/// Every drop rate with one agent that sees the last received observation at a dropped frame
-/// (`hold`), the episodes of a rate batched.
-fn run_rates(
-    args: &EvalArgs,
-    env_id: &str,
-    opts: &EnvOptions,
-    spec: &EnvSpec,
-    models: &[DropModel],
-    agent: &mut dyn Agent,
-    name: &str,
-) -> Result<Vec<SettingResult>> {
-    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
-    let bar = progress_bar(models.len() * args.episodes * spec.max_episode_steps)?;
-    let mut results = Vec::new();
-    for model in models {
-        let rate = model.rate();
-        bar.set_message(format!("{} {name} μ={rate}", spec.id));
-        let mut envs = make_envs(env_id, opts, model, args.seed, args.episodes)?;
-        let episodes = run_episodes(&mut envs, agent, &seeds, |running| {
-            bar.inc(running as u64);
-        })?;
-        results.push(SettingResult::new(&spec.id, rate, "hold", episodes));
-    }
-    bar.finish_and_clear();
-    Ok(results)
-}
-
-/// `--json`: the results with what produced them (`extra`: the algorithm's own keys).
-fn write_results(
-    path: &Path,
-    args: &EvalArgs,
-    spec: &EnvSpec,
-    algo: &str,
-    extra: serde_json::Value,
-    results: &[SettingResult],
-) -> Result<()> {
-    let mut body = serde_json::json!({
-        "env": spec.id,
-        "algo": algo,
-        "label": args.label,
-        "dataset": args.dataset,
-        "drop_model": format!("{:?}", args.drops.drop_model).to_lowercase(),
-        "seed": args.seed,
-        "episodes": args.episodes,
-        "mkl_cbwr": crate::mkl_cbwr(),
-        "results": results,
-    });
-    if let (Some(b), serde_json::Value::Object(e)) = (body.as_object_mut(), extra) {
-        b.extend(e);
-    }
-    crate::out::write_atomic(path, serde_json::to_string_pretty(&body)?.as_bytes())
-        .with_context(|| format!("--json {}", path.display()))
-}
-
-/// The env of a run folder's model: --env (which must be the run's own, its default) with the
-/// env options of the flags, checked against the model's dims.
-fn run_env(
-    args: &EvalArgs,
-    dir: &Path,
-    run_env: &str,
-    obs_dim: usize,
-    act_dim: usize,
-) -> Result<(String, EnvOptions, EnvSpec)> {
-    let env_id = args.env.clone().unwrap_or_else(|| run_env.to_string());
-    anyhow::ensure!(
-        env_id == run_env,
-        "--run {}: the run is for {run_env}, not --env {env_id}",
-        dir.display()
-    );
-    let flag = EnvOptions {
-        use_contact_forces: args.use_contact_forces,
+/// The agent `--run` or `--policy` names.
+fn load(args: &EvalArgs, device: tch::Device) -> Result<LoadedAgent> {
+    let opts = LoadOptions {
+        device,
+        target_return: args.target_return,
+        sampler: args.sampler.clone(),
+        warm_start: args.warm_start.map(|WarmStartArg(w)| w),
     };
-    // a model of an Ant trained on contact-force observations runs in that layout
-    let opts = d3d_mujoco::options_for_dims(&env_id, &flag, obs_dim, act_dim)
-        .context("--env")?
-        .unwrap_or(flag);
-    let spec: EnvSpec = d3d_mujoco::make(&env_id, &opts)
-        .context("--env")?
-        .spec()
-        .clone();
-    anyhow::ensure!(
-        obs_dim == spec.obs_dim && act_dim == spec.act_dim,
-        "--run {}: the model has {obs_dim}/{act_dim} obs/act dims, {} has {}/{}",
-        dir.display(),
-        spec.id,
-        spec.obs_dim,
-        spec.act_dim
-    );
-    Ok((env_id, opts, spec))
-}
-
-/// libtorch's seed for the D3D sampler in one setting: a hash of (eval seed, drop rate,
-/// estimation), so every setting is reproducible on its own.
-fn setting_seed(seed: u64, rate: f64, estimation: &str) -> i64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    for b in rate
-        .to_bits()
-        .to_le_bytes()
-        .iter()
-        .chain(estimation.as_bytes())
-    {
-        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+    if let Some(dir) = &args.run {
+        let algo = algo_of(dir).with_context(|| format!("--run {}", dir.display()))?;
+        return Ok(algo.get().load_agent(dir, &opts)?);
     }
-    (h & (i64::MAX as u64)) as i64
-}
-
-/// `d3d eval --run DIR`: D3D's Algorithm 1 per (drop rate, estimation), batched over episodes.
-fn run_d3d(args: &EvalArgs, dir: &Path, models: Vec<DropModel>, device: tch::Device) -> Result<()> {
-    let model =
-        D3dModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
-    let (env_id, opts, spec) = run_env(
-        args,
-        dir,
-        &model.cfg.env,
-        model.meta.obs_dim,
-        model.meta.act_dim,
-    )?;
-    let mut model = model;
-    if let Some(s) = &args.sampler {
-        model.cfg.sampler.sampler = s.clone();
-    }
-    if let Some(WarmStartArg(w)) = args.warm_start {
-        model.cfg.sampler.warm_start = w;
-    }
-    model.cfg.validate().context("--sampler/--warm-start")?;
-    let sampler = model.cfg.sampler.clone();
-    let mut planner = DiffusionPlanner::new(model);
-    if let Some(r) = args.target_return {
-        planner = planner.with_target_return(r).context("--target-return")?;
-    }
-    planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
-    let target_return = planner.target_return;
-    let seeds: Vec<u64> = (0..args.episodes as u64).map(|i| args.seed + i).collect();
-    let settings = models.len() * args.estimation.len();
-    let bar = progress_bar(settings * args.episodes * spec.max_episode_steps)?;
-    let mut results = Vec::new();
-    for model in &models {
-        let rate = model.rate();
-        for est in &args.estimation {
-            let est = Estimation::from(*est);
-            bar.set_message(format!("{} D3D {} μ={rate}", spec.id, est.name()));
-            let mut envs = make_envs(&env_id, &opts, model, args.seed, args.episodes)?;
-            let mut agent = D3dAgent::new(planner, est)?;
-            // the sampler's noise comes from libtorch's generator: seeded per setting, so a
-            // setting's result does not depend on which settings ran before it
-            tch::manual_seed(setting_seed(args.seed, rate, est.name()));
-            let episodes = run_episodes(&mut envs, &mut agent, &seeds, |running| {
-                bar.inc(running as u64);
-            })?;
-            planner = agent.planner;
-            results.push(SettingResult::new(&spec.id, rate, est.name(), episodes));
+    opts.no_planner_options("the --policy agents have no planner")?;
+    let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
+    let choice = resolve_policy(&args.policy, &env_guess)
+        .with_context(|| format!("--policy {}", args.policy))?;
+    Ok(match choice {
+        PolicyChoice::Random => LoadedAgent::random(),
+        PolicyChoice::File(path) => {
+            LoadedAgent::policy_file(&path, "td3", "TD3", "--policy", device)?
         }
-    }
-    bar.finish_and_clear();
-    let warm = sampler
-        .warm_start
-        .map_or("off".into(), |w| format!("{}:{}", w.k0, w.steps));
-    println!(
-        "{} — D3D run {}, target return {target_return}, sampler {} (warm start {warm}), {} episodes per setting, drop model {:?}",
-        spec.id,
-        dir.display(),
-        sampler.sampler,
-        args.episodes,
-        args.drops.drop_model
-    );
-    print_results(&results);
-    if let Some(path) = &args.json {
-        let extra = serde_json::json!({
-            "run": dir.display().to_string(),
-            "target_return": target_return,
-            "sampler": sampler.sampler.to_string(),
-            "warm_start": sampler.warm_start,
-        });
-        write_results(path, args, &spec, "d3d", extra, &results)?;
-    }
-    Ok(())
-}
-
-/// Which algorithm trained the run folder `dir` (from its config.toml's keys).
-pub(crate) fn run_kind(dir: &Path) -> Result<Algo> {
-    let path = dir.join("config.toml");
-    let text = std::fs::read_to_string(&path).with_context(|| {
-        format!(
-            "{}: cannot read (not a `d3d train` run folder)",
-            path.display()
-        )
-    })?;
-    let table: toml::Table =
-        toml::from_str(&text).with_context(|| format!("{}: not a run config", path.display()))?;
-    if table.get("algo").and_then(toml::Value::as_str) == Some("bc") {
-        Ok(Algo::Bc)
-    } else if table.contains_key("horizon") && table.contains_key("diffusion_steps") {
-        Ok(Algo::D3d)
-    } else if table.contains_key("context") {
-        Ok(match table.get("drop_span_embedding") {
-            Some(toml::Value::Boolean(true)) => Algo::Defog,
-            _ => Algo::Dt,
-        })
-    } else {
-        anyhow::bail!("{}: not a D3D, DT/DeFog or BC run config", path.display())
-    }
-}
-
-/// Refuses D3D's sampling flags for another algorithm (`why` says which).
-fn no_d3d_flags(args: &EvalArgs, why: String) -> Result<()> {
-    anyhow::ensure!(
-        args.target_return.is_none() && args.sampler.is_none() && args.warm_start.is_none(),
-        "--target-return/--sampler/--warm-start: D3D's; {why}"
-    );
-    Ok(())
-}
-
-/// `d3d eval --run DIR` of a DT / DeFog run: the batched agent sees the last received
-/// observation at a dropped frame (DeFog also the drop span); its return-to-go falls only by
-/// the rewards delivered.
-fn run_dt(
-    args: &EvalArgs,
-    dir: &Path,
-    models: Vec<DropModel>,
-    algo: Algo,
-    device: tch::Device,
-) -> Result<()> {
-    no_d3d_flags(
-        args,
-        format!(
-            "the {} run in {} conditions on its config's target_return",
-            algo.name(),
-            dir.display()
-        ),
-    )?;
-    let model =
-        DtModel::load(dir, device, false).with_context(|| format!("--run {}", dir.display()))?;
-    let (env_id, opts, spec) = run_env(
-        args,
-        dir,
-        &model.cfg.env,
-        model.meta.obs_dim,
-        model.meta.act_dim,
-    )?;
-    let name = algo.name();
-    let target_return = model.cfg.target_return;
-    let mut agent = DtAgent::new(model);
-    let results = run_rates(args, &env_id, &opts, &spec, &models, &mut agent, name)?;
-    println!(
-        "{} — {name} run {}, target return {target_return}, {} episodes per rate, drop model {:?}",
-        spec.id,
-        dir.display(),
-        args.episodes,
-        args.drops.drop_model
-    );
-    print_results(&results);
-    if let Some(path) = &args.json {
-        let extra = serde_json::json!({
-            "run": dir.display().to_string(),
-            "target_return": target_return,
-        });
-        write_results(path, args, &spec, &name.to_lowercase(), extra, &results)?;
-    }
-    Ok(())
+    })
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    crate::pin_mkl_path();
+    runtime::pin_mkl_path();
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
     d3d_nn::set_threads(args.threads);
-    let device = crate::train_online::parse_device(&args.device)?;
-    let models = args
+    let device = runtime::parse_device(&args.device)?;
+    let drops = args
         .drops
         .drop_rates
         .iter()
         .map(|r| args.drops.model(*r))
-        .collect::<Result<Vec<_>>>()?;
-    if let Some(dir) = &args.run {
-        return match run_kind(dir).with_context(|| format!("--run {}", dir.display()))? {
-            Algo::D3d => run_d3d(args, dir, models, device),
-            Algo::Bc => {
-                no_d3d_flags(args, format!("{} is a BC run", dir.display()))?;
-                run_policy(args, models, device, Some(dir))
-            }
-            algo => run_dt(args, dir, models, algo, device),
-        };
-    }
-    run_policy(args, models, device, None)
-}
-
-/// A frozen actor (--policy: a TD3 policy file, or the policy of the BC run `bc_run`) or the
-/// random agent, holding the last received observation at a dropped frame.
-fn run_policy(
-    args: &EvalArgs,
-    models: Vec<DropModel>,
-    device: tch::Device,
-    bc_run: Option<&Path>,
-) -> Result<()> {
-    let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());
-    let (flag, policy_path) = match bc_run {
-        Some(dir) => ("--run", Some(dir.join(d3d_nn::bc::POLICY_FILE))),
-        None => (
-            "--policy",
-            resolve_policy(&args.policy, &env_guess)
-                .with_context(|| format!("--policy {}", args.policy))?,
-        ),
+        .collect::<Result<Vec<DropModel>>>()?;
+    let mut agent = load(args, device)?;
+    let env = EnvBinding::new(&mut agent, args.env.as_deref(), args.use_contact_forces)?;
+    let spec = EvalSpec {
+        env,
+        drops,
+        drop_model: args.drops.drop_model.name().into(),
+        estimations: args.estimation.clone(),
+        episodes: args.episodes,
+        seed: args.seed,
+        label: args.label.clone(),
+        dataset: args.dataset.clone(),
     };
-    let policy = policy_path
-        .as_deref()
-        .map(|p| ActorPolicy::load(p, device).with_context(|| format!("{flag} {}", p.display())))
-        .transpose()?;
-    let env_id = match (&args.env, &policy) {
-        (Some(e), _) => e.clone(),
-        (None, Some(p)) => p.meta.env.clone(),
-        (None, None) => env_guess,
+    let mut bar = Bar::new(spec.max_steps(&agent))?;
+    let report = evaluate(&mut agent, &spec, &mut bar)?;
+    bar.0.finish_and_clear();
+    let per = if spec.modes(&agent).len() > 1 || agent.agent.estimations().len() > 1 {
+        "setting"
+    } else {
+        "rate"
     };
-    let opts = EnvOptions {
-        use_contact_forces: args
-            .use_contact_forces
-            .or(policy.as_ref().and_then(|p| p.meta.use_contact_forces)),
-    };
-    let probe = d3d_mujoco::make(&env_id, &opts).context("--env")?;
-    let spec = probe.spec().clone();
-    if let Some(p) = &policy {
-        anyhow::ensure!(
-            p.meta.obs_dim == spec.obs_dim && p.meta.act_dim == spec.act_dim,
-            "{flag}: made for {} ({}/{} dims), not {} ({}/{})",
-            p.meta.env,
-            p.meta.obs_dim,
-            p.meta.act_dim,
-            spec.id,
-            spec.obs_dim,
-            spec.act_dim
-        );
-    }
-    let has_policy = policy.is_some();
-    let mut agent: Box<dyn Agent> = match policy {
-        Some(p) => Box::new(HoldLast::new(p)),
-        None => Box::new(HoldLast::new(RandomAgent::new(&spec))),
-    };
-    let name = match (bc_run, has_policy) {
-        (Some(_), _) => "BC",
-        (None, true) => "TD3",
-        (None, false) => "random",
-    };
-    let results = run_rates(args, &env_id, &opts, &spec, &models, agent.as_mut(), name)?;
-    let policy_name = policy_path
-        .as_ref()
-        .map_or("random".to_string(), |p| p.display().to_string());
     println!(
-        "{} — {name} policy {policy_name}, {} episodes per rate, drop model {:?}",
-        spec.id, args.episodes, args.drops.drop_model
+        "{} — {}, {} episodes per {per}, drop model {:?}",
+        report.env, agent.summary, args.episodes, args.drops.drop_model
     );
-    print_results(&results);
+    print_results(&report.results);
     if let Some(path) = &args.json {
-        let mut extra = serde_json::json!({ "policy": policy_name });
-        if let (Some(dir), Some(m)) = (bc_run, extra.as_object_mut()) {
-            m.insert("run".into(), dir.display().to_string().into());
-        }
-        write_results(path, args, &spec, &name.to_lowercase(), extra, &results)?;
+        report
+            .write(path)
+            .with_context(|| format!("--json {}", path.display()))?;
     }
     Ok(())
 }

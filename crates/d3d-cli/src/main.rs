@@ -10,7 +10,6 @@ mod bench;
 mod collect;
 mod dataset;
 mod eval;
-mod out;
 mod plot;
 mod replay;
 mod sweep;
@@ -58,7 +57,8 @@ enum Command {
     /// Train an online agent (TD3: the paper's TD3 baseline and the data-collection policy).
     #[command(subcommand)]
     TrainOnline(train_online::TrainOnlineCommand),
-    /// Benchmarks (environment steps per second on 1 and 2 threads).
+    /// Benchmarks: env steps per second (`env`), D3D's training step and decision latency
+    /// (`d3d`), TD3 (`td3`).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Run an experiment grid from a sweep file (tasks × datasets × algos × seeds under drops):
@@ -108,32 +108,6 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
-}
-
-/// MKL's code path for libtorch's matrix products, pinned by `d3d collect` and `d3d eval`.
-const MKL_CBWR: &str = "COMPATIBLE";
-
-/// Sets `MKL_CBWR` to `COMPATIBLE` unless the caller set it (what runs is then read back from
-/// the environment: [`mkl_cbwr`]).
-/// MKL picks its code path by CPU, so the same network gives results that differ in their last
-/// bits from one kind of x86-64 CPU to another, and the episodes of a rollout part from there
-/// on; `COMPATIBLE` is the path MKL documents as giving the same results on all of them (Intel's
-/// "conditional numerical reproducibility"). Measured on the 2-core AMD EPYC (AVX2), one
-/// thread: a 100k-transition Hopper collect costs the same; a DT evaluation (10 episodes at
-/// μ = 0.4) 1.35–1.5× the time; a DT training step 1.6×, which is why training is not pinned.
-/// MKL reads the variable once, at its first call: this runs before any libtorch operation and
-/// before other threads start (it changes the process environment).
-pub(crate) fn pin_mkl_path() {
-    if mkl_cbwr().is_none() {
-        std::env::set_var("MKL_CBWR", MKL_CBWR);
-    }
-}
-
-/// The `MKL_CBWR` in force (None: unset or blank), as datasets and results record it.
-pub(crate) fn mkl_cbwr() -> Option<String> {
-    std::env::var("MKL_CBWR")
-        .ok()
-        .filter(|v| !v.trim().is_empty())
 }
 
 /// The number of cores this process may use (1 if unknown): the default of `collect --threads 0`

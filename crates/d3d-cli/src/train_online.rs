@@ -64,38 +64,6 @@ pub struct Td3Args {
     save_replay: Option<PathBuf>,
 }
 
-/// Parses `--device auto|cpu|cuda[:N]`.
-pub fn parse_device(s: &str) -> Result<tch::Device> {
-    let n = match s {
-        "cpu" => return Ok(tch::Device::Cpu),
-        "auto" => return Ok(tch::Device::cuda_if_available()),
-        "cuda" => 0,
-        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
-            Some(Ok(n)) => n,
-            _ => anyhow::bail!("--device: expected auto, cpu, cuda or cuda:N, got `{s}`"),
-        },
-    };
-    // libtorch panics later (deep in a tensor op) on a device it does not have: check here
-    let count = if tch::Cuda::is_available() {
-        tch::Cuda::device_count().max(0) as usize
-    } else {
-        0
-    };
-    anyhow::ensure!(
-        n < count,
-        "--device {s}: {}; use --device cpu or auto (`make build-cuda` builds d3d with CUDA)",
-        if count == 0 {
-            "no CUDA device here (a CPU-only build of d3d, or no NVIDIA GPU/driver)".to_string()
-        } else {
-            format!(
-                "only {count} CUDA device(s) here (cuda:0 to cuda:{})",
-                count - 1
-            )
-        }
-    );
-    Ok(tch::Device::Cuda(n))
-}
-
 pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {
     match cmd {
         TrainOnlineCommand::Td3(a) => td3(a),
@@ -104,7 +72,14 @@ pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {
 
 fn td3(a: &Td3Args) -> Result<()> {
     anyhow::ensure!(a.steps > 0, "--steps: must be at least 1");
-    let device = parse_device(&a.device)?;
+    let device = d3d_algos::runtime::parse_device(&a.device)?;
+    // a run folder of another algorithm is not overwritten
+    d3d_algos::registry::check_folder_algo(
+        &a.out,
+        d3d_algos::Algo::Td3,
+        "--out",
+        "a TD3 run (train-online td3)",
+    )?;
     d3d_nn::set_threads(a.threads);
     let opts = EnvOptions {
         use_contact_forces: a.use_contact_forces,

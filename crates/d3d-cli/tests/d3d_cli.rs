@@ -119,6 +119,7 @@ fn collect_train_resume_eval() {
 
     // --config: a run's config.toml, edited, as the starting point of another run
     let cfg_text = std::fs::read_to_string(run.join("config.toml")).expect("config");
+    assert!(cfg_text.starts_with("algo = \"d3d\"\n"), "{cfg_text}");
     let custom = dir.path().join("custom.toml");
     std::fs::write(&custom, cfg_text.replace("dim = 8", "dim = 16")).expect("write");
     let run2 = dir.path().join("run2");

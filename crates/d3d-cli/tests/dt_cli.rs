@@ -128,6 +128,8 @@ fn train_resume_eval_dt_and_defog() {
     }
     // a DT config given to --algo defog
     let cfg = dir.path().join("dt").join("config.toml");
+    let text = std::fs::read_to_string(&cfg).expect("config");
+    assert!(text.starts_with("algo = \"dt\"\n"), "{text}");
     fails(
         &d3d(&[
             "train",

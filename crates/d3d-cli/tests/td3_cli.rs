@@ -355,3 +355,79 @@ fn eval_pins_the_mkl_path() {
     assert_eq!(a["mkl_cbwr"], "COMPATIBLE");
     assert_eq!(c["mkl_cbwr"], "AUTO");
 }
+
+/// A run folder of another algorithm is not overwritten: `train-online td3` and `train` refuse
+/// it before writing anything, and `eval --run` of a TD3 folder evaluates its last policy.
+#[test]
+fn a_folder_of_another_algorithm_is_left_alone() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let other = dir.path().join("d3d-run");
+    std::fs::create_dir_all(&other).expect("mkdir");
+    let config = "algo = \"d3d\"\nenv = \"Hopper-v4\"\n";
+    std::fs::write(other.join("config.toml"), config).expect("write");
+    let args = ["train-online", "td3", "--env", "Hopper-v4", "--steps", "20"];
+    for resume in [false, true] {
+        let mut a = args.to_vec();
+        a.extend(["--out", s(&other)]);
+        if resume {
+            a.push("--resume");
+        }
+        fails(&d3d(&a), "holds a D3D run, not a TD3 run");
+    }
+    let data = random_hopper(dir.path(), 300);
+    let train = [
+        "train",
+        "--algo",
+        "bc",
+        "--env",
+        "Hopper-v4",
+        "--preset",
+        "tiny",
+        "--dataset",
+    ];
+    let mut a = train.to_vec();
+    a.extend([s(&data), "--out", s(&other), "--resume"]);
+    fails(&d3d(&a), "holds a D3D run, not --algo BC");
+    let left: Vec<_> = std::fs::read_dir(&other).expect("ls").flatten().collect();
+    assert_eq!(left.len(), 1, "{left:?}");
+    assert_eq!(
+        std::fs::read_to_string(other.join("config.toml")).expect("read"),
+        config
+    );
+
+    // a TD3 run folder: tagged `algo = "td3"`, evaluated through the registry
+    let td3 = dir.path().join("td3");
+    let mut a = args.to_vec();
+    a.extend([
+        "--out",
+        s(&td3),
+        "--start-steps",
+        "10",
+        "--eval-interval",
+        "20",
+        "--eval-episodes",
+        "1",
+        "--checkpoint-interval",
+        "20",
+    ]);
+    ok(&d3d(&a));
+    let cfg = std::fs::read_to_string(td3.join("config.toml")).expect("read");
+    assert!(cfg.starts_with("algo = \"td3\"\n"), "{cfg}");
+    let json = dir.path().join("td3.json");
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&td3),
+        "--episodes",
+        "1",
+        "--drop-rates",
+        "0",
+        "--json",
+        s(&json),
+    ]));
+    let r = read_json(&json);
+    assert_eq!(r["algo"], "td3");
+    assert!(r["policy"]
+        .as_str()
+        .is_some_and(|p| p.ends_with("policy_0000020.safetensors")));
+}

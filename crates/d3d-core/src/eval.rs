@@ -34,11 +34,51 @@ pub trait Agent {
     }
 }
 
+/// How an agent replaces a dropped observation: `hold` (the last received one, every
+/// baseline) or D3D's `iterative` / `direct` estimation (paper §III-C, Algorithm 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Estimation {
+    Iterative,
+    Direct,
+    Hold,
+}
+
+impl Estimation {
+    /// Every mode, in the order reports list them.
+    pub const ALL: [Estimation; 3] = [Self::Iterative, Self::Direct, Self::Hold];
+
+    /// The mode's name in reports, configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Iterative => "iterative",
+            Self::Direct => "direct",
+            Self::Hold => "hold",
+        }
+    }
+}
+
+impl std::fmt::Display for Estimation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Estimation {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|e| e.name() == s)
+            .ok_or_else(|| format!("unknown estimation `{s}` (iterative, direct or hold)"))
+    }
+}
+
 /// One finished episode.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub seed: u64,
-    pub steps: usize,
     pub terminated: bool,
     /// Adroit: success at the last step, where the task defines it.
     pub success: Option<bool>,
@@ -120,7 +160,6 @@ pub fn run_episodes<E: Env>(
                 let drops = envs[i].stats().clone();
                 results[i] = Some(EpisodeResult {
                     seed: seeds[i],
-                    steps: drops.steps,
                     terminated: st.terminated,
                     success: st.success,
                     substitution_mae: (sub_err[i].1 > 0)
@@ -341,7 +380,7 @@ pub struct SettingResult {
     pub drop_rate: f64,
     /// How dropped frames are handled: `hold` (last received observation) for the baselines,
     /// `iterative` / `direct` for D3D.
-    pub estimation: String,
+    pub estimation: Estimation,
     /// True (undiscounted) episode returns.
     pub returns: Vec<f64>,
     pub return_mean: f64,
@@ -363,7 +402,7 @@ impl SettingResult {
     pub fn new(
         env_id: &str,
         drop_rate: f64,
-        estimation: &str,
+        estimation: Estimation,
         episodes: Vec<EpisodeResult>,
     ) -> Self {
         let returns: Vec<f64> = episodes.iter().map(|e| e.drops.true_return).collect();
@@ -373,13 +412,13 @@ impl SettingResult {
             .map(|x| crate::scores::normalized_score(env_id, *x))
             .collect();
         let n = norm.as_deref().map(mean_ci);
-        let steps: usize = episodes.iter().map(|e| e.steps).sum();
+        let steps: usize = episodes.iter().map(|e| e.drops.steps).sum();
         let dropped: usize = episodes.iter().map(|e| e.drops.dropped).sum();
         let maes: Vec<f64> = episodes.iter().filter_map(|e| e.substitution_mae).collect();
         let successes: Option<Vec<bool>> = episodes.iter().map(|e| e.success).collect();
         Self {
             drop_rate,
-            estimation: estimation.to_string(),
+            estimation,
             return_mean: r.mean,
             return_ci95: r.ci95,
             normalized_mean: n.map(|m| m.mean),
@@ -459,7 +498,7 @@ mod substitution_tests {
         // decisions after steps 2, 3 and 5 hold obs 1, 1 and 4: errors 1, 2, 1
         let mae = res[0].substitution_mae.expect("substituted");
         assert!((mae - 4.0 / 3.0).abs() < 1e-12, "{mae}");
-        let s = SettingResult::new("Counter-v0", 0.5, "hold", res);
+        let s = SettingResult::new("Counter-v0", 0.5, Estimation::Hold, res);
         assert_eq!(s.returns, vec![6.0]);
         assert!((s.drop_fraction - 0.5).abs() < 1e-12);
         assert_eq!(s.longest_dropped_run, 2);

@@ -20,5 +20,6 @@ pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode
 pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};
 pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};
 pub use eval::{
-    mean_ci, run_episodes, Agent, EpisodeResult, HoldLast, MeanCi, RandomAgent, SettingResult,
+    mean_ci, run_episodes, Agent, EpisodeResult, Estimation, HoldLast, MeanCi, RandomAgent,
+    SettingResult,
 };

@@ -18,25 +18,7 @@ use std::collections::VecDeque;
 
 use crate::env::EnvError;
 use crate::eval::Agent;
-
-/// How a dropped state is replaced.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Estimation {
-    Iterative,
-    Direct,
-    Hold,
-}
-
-impl Estimation {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Iterative => "iterative",
-            Self::Direct => "direct",
-            Self::Hold => "hold",
-        }
-    }
-}
+pub use crate::eval::Estimation;
 
 /// What Algorithm 1 needs from the model, batched.
 pub trait Planner {

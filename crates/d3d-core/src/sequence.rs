@@ -23,7 +23,7 @@ pub enum NormalizerKind {
     /// Per-dimension min–max to [−1, 1] (Diffuser's `LimitsNormalizer`): keeps distances in
     /// proportion, so a dimension whose values sit in a tiny range (a joint at its limit) stays
     /// near-constant instead of being stretched over [−1, 1] with its jitter, as the CDF does
-    /// (docs/results.md, "Walker2d-v4 — expert").
+    /// (docs/notes/d3d-walker2d-diagnosis.md).
     Limits,
 }
 
@@ -215,7 +215,7 @@ impl Default for ReturnConfig {
 /// over 90% of [−1, 1], so a dimension that sits in a tiny range with rare excursions (a joint
 /// at its limit) becomes its own jitter, magnified. On our Walker2d expert data dims 3, 6 and
 /// 12 (knee angles and a knee velocity) have shares 0.005, 0.013 and 0.024 and its `cdf` model
-/// plans worse than holding the state (docs/results.md); Hopper's lowest share is 0.33.
+/// plans worse than holding the state (docs/notes/d3d-walker2d-diagnosis.md); Hopper's lowest share is 0.33.
 pub fn narrow_dims(data: &[f32], dim: usize, max_share: f64) -> Vec<(usize, f64)> {
     let n = data.len().checked_div(dim).unwrap_or(0);
     if n < 2 {

@@ -1,5 +1,5 @@
 //! Behaviour cloning: a deterministic actor π(s) = mid + half · tanh(MLP(s)) (TD3's actor,
-//! [`crate::td3::Actor`]) fitted to a dataset's actions by mean squared error. It is how D4RL
+//! [`crate::actor::Actor`]) fitted to a dataset's actions by mean squared error. It is how D4RL
 //! made the Adroit `cloned` data: rollouts of a behaviour-cloned policy mixed 50/50 with the
 //! demonstrations (reference-facts.md, "Datasets"); `d3d collect --mix RUN/policy.safetensors,
 //! expert` does the same with a BC run of d3d. Defaults (`paper`): CORL's BC
@@ -24,15 +24,17 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
 
+use crate::actor::Actor;
 use crate::adam::Adam;
 use crate::checkpoint;
 use crate::d3d::Preset;
-use crate::online::{run_err, TrainError};
 use crate::policy::{read_meta, write_meta, PolicyMeta};
 use crate::run::RunFolder;
-use crate::td3::Actor;
+use crate::training::{run_err, TrainError};
 use crate::NnError;
 
+/// The `algo` tag of a BC run folder's `config.toml`.
+pub const ALGO: &str = "bc";
 /// The run's config file.
 pub const CONFIG_FILE: &str = "config.toml";
 /// The policy a BC run makes (and `policy.json` beside it).
@@ -42,8 +44,6 @@ const OPTIM_FILE: &str = "optim.safetensors";
 /// A BC run's settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BcConfig {
-    /// Always `"bc"`: tells a BC run folder from the other algorithms'.
-    pub algo: String,
     /// Gymnasium ID of the task.
     pub env: String,
     pub preset: Preset,
@@ -70,7 +70,6 @@ impl BcConfig {
             Preset::Tiny => (vec![32, 32], 64, 200, 20, 100),
         };
         Self {
-            algo: "bc".into(),
             env: env.to_string(),
             preset,
             seed: 0,
@@ -85,9 +84,6 @@ impl BcConfig {
 
     pub fn validate(&self) -> Result<(), NnError> {
         let bad = |m: &str| Err(NnError::Invalid(m.to_string()));
-        if self.algo != "bc" {
-            return bad("algo must be \"bc\"");
-        }
         if self.hidden.is_empty() || self.hidden.iter().any(|h| *h < 1) {
             return bad("hidden must list at least one positive width");
         }
@@ -255,7 +251,7 @@ pub fn train_bc(
         };
         BcModel::new(cfg, meta, device)
     };
-    run.write_config(cfg)?;
+    run.write_config(ALGO, cfg)?;
     let (obs, act) = data_tensors(ds, device);
     let n = ds.len();
     let (mut sum, mut n_sum) = (0.0, 0usize);

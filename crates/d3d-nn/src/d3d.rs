@@ -34,27 +34,10 @@ use crate::diffusion::{
     WarmStartConfig,
 };
 use crate::inverse::{InvDynConfig, InverseDynamics};
-use crate::td3::soft_update;
+pub use crate::preset::Preset;
+use crate::training::soft_update;
 use crate::unet::{TemporalUnet, UnetConfig};
 use crate::NnError;
-
-/// Model presets.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum Preset {
-    /// D3D Table II: H = 100 (MuJoCo) / 20 (pen) / 40 (door, relocate, hammer), K = 200, U-Net
-    /// dim 128 mults (1, 4, 8), ω = 1.2, α = 0.5, C = 20 (10 for pen, where C = 20 would leave
-    /// no state to plan), 2e6 steps, inverse dynamics 1024 hidden; DDPM over all K steps.
-    Paper,
-    /// A CPU-sized model: H = 32, C = 8, dim 32 mults (1, 2), K = 100 sampled by DDIM in 5
-    /// steps, warm-started from the previous plan at k0 = 29 (cold: an episode's first plan),
-    /// 150k steps (the reasons and measurements are at `Preset::config`).
-    Cpu,
-    /// Seconds-long runs for tests: H = 8, C = 2, dim 8, K = 10.
-    Tiny,
-}
 
 /// Everything that defines a D3D run (saved as the run's `config.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -92,7 +75,7 @@ pub struct D3dConfig {
     /// episode's first H steps: the plans of its first H + C decisions), the rest uniform over
     /// all windows (DD: 0, uniform; a config without the key is 0). With H = 32 such windows are
     /// ~3% of those of 1000-step expert episodes, too few for the planner to learn the first
-    /// steps from a standing pose (docs/results.md, Walker2d).
+    /// steps from a standing pose (docs/notes/d3d-walker2d-diagnosis.md).
     #[serde(default)]
     pub start_share: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
@@ -451,6 +434,8 @@ pub struct D3dModel {
 }
 
 /// File names inside a run folder.
+/// The `algo` tag of a D3D run folder's `config.toml`.
+pub const ALGO: &str = "d3d";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const META_FILE: &str = "model.json";
 pub const OPTIM_FILE: &str = "optim.safetensors";

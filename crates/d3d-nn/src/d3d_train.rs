@@ -16,8 +16,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use crate::d3d::{read_config, D3dConfig, D3dModel, Losses, TrainData, CONFIG_FILE};
-use crate::online::{run_err, TrainError};
 use crate::run::RunFolder;
+use crate::training::{run_err, TrainError};
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -72,7 +72,7 @@ pub fn train_d3d(
         ));
     }
     model.cfg.train_steps = cfg.train_steps;
-    run.write_config(cfg)?;
+    run.write_config(crate::d3d::ALGO, cfg)?;
     let data = TrainData::new(ds, cfg, &model.meta.normalizer, device)?;
 
     let mut sum = Losses::default();

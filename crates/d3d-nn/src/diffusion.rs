@@ -16,7 +16,7 @@
 //! is then x_0 and the sampler uses its output as x̂_0 directly. With ε, x̂_0 = x_k/√ᾱ_k −
 //! √(1/ᾱ_k − 1) ε̂ multiplies the error of ε̂ by up to 1/√ᾱ_k (2·10³ at the top step of K = 100),
 //! so a dimension the model cannot predict lands at the [−1, 1] clip with a random sign; an x_0
-//! model's L2 optimum for it is its conditional mean (docs/results.md, Walker2d).
+//! model's L2 optimum for it is its conditional mean (docs/notes/d3d-walker2d-diagnosis.md).
 //!
 //! Time indices are 0-based like DD's code: index k ∈ [0, K) is the paper's step k + 1.
 

@@ -204,7 +204,8 @@ impl DtConfig {
     /// The config of `preset` for DT (`defog` false) or DeFog on `env`, seed 0, target return
     /// [`target_return_for`] `env`:
     /// - `paper`: CORL's DT ([`DtConfig::default`]) / DeFog's reference ([`DtConfig::defog`]);
-    /// - `cpu`: CPU_PRESET_DOC
+    /// - `cpu`: [`DtConfig::cpu`], 2 layers, 2 heads, 64 wide, lr 3e-4, 2000 warmup steps, the
+    ///   rest CORL's (DeFog: with the span embedding and masking, and fine-tuning steps);
     /// - `tiny`: [`DtConfig::tiny`] (DeFog: with the span embedding and masking).
     pub fn preset(preset: Preset, env: &str, defog: bool) -> Self {
         let base = match (preset, defog) {
@@ -282,6 +283,15 @@ impl DtConfig {
             log_every: 10,
             checkpoint_every: 100,
             ..Self::default()
+        }
+    }
+
+    /// The run folder's `algo` tag: DeFog with the drop-span embedding, else DT.
+    pub fn algo(&self) -> &'static str {
+        if self.drop_span_embedding {
+            ALGO_DEFOG
+        } else {
+            ALGO_DT
         }
     }
 
@@ -862,6 +872,9 @@ pub struct DtMeta {
 }
 
 /// File names inside a DT / DeFog model folder.
+/// The `algo` tags of DT and DeFog run folders' `config.toml`.
+pub const ALGO_DT: &str = "dt";
+pub const ALGO_DEFOG: &str = "defog";
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const OPTIM_FILE: &str = "optim.safetensors";
 pub const META_FILE: &str = "model.json";
@@ -1084,7 +1097,8 @@ impl DtModel {
         let text = serde_json::to_string(&saved).map_err(|e| NnError::file(&meta, e))?;
         d3d_core::fsx::write_atomic(&meta, text.as_bytes()).map_err(|e| NnError::file(&meta, e))?;
         let cfg = dir.join(CONFIG_FILE);
-        let text = toml::to_string(&self.cfg).map_err(|e| NnError::file(&cfg, e))?;
+        let text = crate::run::tagged_toml(self.cfg.algo(), &self.cfg)
+            .map_err(|e| NnError::file(&cfg, e))?;
         d3d_core::fsx::write_atomic(&cfg, text.as_bytes()).map_err(|e| NnError::file(&cfg, e))
     }
 

@@ -18,8 +18,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
 use crate::dt::{DtConfig, DtData, DtModel, CONFIG_FILE};
-use crate::online::{run_err, TrainError};
 use crate::run::RunFolder;
+use crate::training::{run_err, TrainError};
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -102,7 +102,7 @@ pub fn train_dt(
     };
     model.cfg.train_steps = cfg.train_steps;
     model.cfg.finetune_steps = cfg.finetune_steps;
-    run.write_config(cfg)?;
+    run.write_config(cfg.algo(), cfg)?;
     let total = cfg.train_steps + cfg.finetune_steps;
     let (mut sum, mut n_sum) = (0.0, 0usize);
     let mut t_log = Instant::now();

@@ -3,11 +3,14 @@
 //!
 //! - [`init`] — PyTorch's default layer initialisation (the reference codes are PyTorch).
 //! - [`mlp`] — a plain MLP with parameters named by path (`l0`, `l1`, ...).
+//! - [`actor`] — the actor and twin critics of TD3 and BC, and a frozen actor's forward pass.
+//! - [`training`] — training plumbing: [`training::TrainError`], metrics JSONL, soft updates.
 //! - [`adam`] — Adam / AdamW with torch's update whose moments are saved (resume).
 //! - [`checkpoint`] — several VarStores in one safetensors file, written atomically.
 //! - [`replay`] — the transition replay buffer of online agents, saved for resume.
 //! - [`td3`] — TD3 (Fujimoto et al. 2018), the paper's TD3 baseline and d3d's data collector.
 //! - [`policy`] — a frozen deterministic actor as a batched [`d3d_core::Agent`].
+//! - [`preset`] — the `paper` / `cpu` / `tiny` presets every algorithm's config starts from.
 //! - [`unet`] — Decision Diffuser's temporal U-Net ε_θ(x_k, R, k), D3D's noise model.
 //! - [`diffusion`] — the cosine schedule, ε-loss and the one sampler loop (CFG, low temperature,
 //!   inpainting, DDPM/DDIM, warm starts) of D3D §III-B and Algorithm 1.
@@ -16,8 +19,11 @@
 //! - [`d3d_train`] — offline D3D training into a resumable run folder.
 //! - [`dt`] — Decision Transformer and DeFog (drop-span embedding, frame masking): one module.
 //! - [`dt_train`] — offline DT / DeFog training (DeFog: masked training, then fine-tuning).
+//! - [`run`] — the run folder of offline training (config tagged with `algo`, metrics,
+//!   resume state).
 //! - [`bc`] — behaviour cloning into a TD3-shaped actor (D4RL's Adroit `cloned` recipe).
 
+pub mod actor;
 pub mod adam;
 pub mod bc;
 pub mod checkpoint;
@@ -31,10 +37,14 @@ pub mod inverse;
 pub mod mlp;
 pub mod online;
 pub mod policy;
+pub mod preset;
 pub mod replay;
-mod run;
+pub mod run;
 pub mod td3;
+pub mod training;
 pub mod unet;
+
+pub use preset::Preset;
 
 /// Errors of the network code, each naming what failed.
 #[derive(Debug, thiserror::Error)]

@@ -18,7 +18,6 @@
 //! run collected in order (D4RL's "replay" datasets); it refuses a run whose buffer lost some
 //! (a resume that refilled it, or more steps than the buffer holds).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -34,7 +33,12 @@ use tch::Device;
 use crate::policy::{write_meta, PolicyMeta};
 use crate::replay::ReplayBuffer;
 use crate::td3::{rng, Td3, Td3Config, Td3Losses};
+pub use crate::training::TrainError;
+pub(crate) use crate::training::{append_jsonl, run_err, truncate_jsonl, write_atomic};
 use crate::NnError;
+
+/// The `algo` tag of a TD3 run folder's `config.toml`.
+pub const ALGO: &str = "td3";
 
 /// Everything that defines an online run (saved as `config.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -98,57 +102,6 @@ struct ResumeState {
     replay_since: usize,
 }
 
-/// Errors of a training run.
-#[derive(Debug, thiserror::Error)]
-pub enum TrainError {
-    #[error(transparent)]
-    Nn(#[from] NnError),
-    #[error("env: {0}")]
-    Env(#[from] EnvError),
-    #[error("{path}: {message}")]
-    Run { path: String, message: String },
-}
-
-pub(crate) fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
-    TrainError::Run {
-        path: path.display().to_string(),
-        message: message.to_string(),
-    }
-}
-
-/// Writes `text` to `path` through a temp file + rename ([`d3d_core::fsx::write_atomic`]).
-pub(crate) fn write_atomic(path: &Path, text: &str) -> Result<(), TrainError> {
-    d3d_core::fsx::write_atomic(path, text.as_bytes()).map_err(|e| run_err(path, e))
-}
-
-/// Appends one JSON line.
-pub(crate) fn append_jsonl(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(|e| run_err(path, e))?;
-    writeln!(f, "{value}").map_err(|e| run_err(path, e))
-}
-
-/// Keeps only the lines of a JSONL file whose `step` is at most `step` (after a resume).
-pub(crate) fn truncate_jsonl(path: &Path, step: usize) -> Result<(), TrainError> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s as usize <= step)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    write_atomic(path, &kept)
-}
-
 /// The TD3 actor as a batched evaluation agent.
 struct Greedy<'a>(&'a Td3);
 
@@ -192,7 +145,12 @@ pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<SettingResult, TrainE
         .map_err(|e| TrainError::Env(EnvError::Invalid(e.to_string())))?;
     let seeds = eval_seeds(wrapped.len());
     let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| {})?;
-    Ok(SettingResult::new(&id, 0.0, "hold", res))
+    Ok(SettingResult::new(
+        &id,
+        0.0,
+        d3d_core::planning::Estimation::Hold,
+        res,
+    ))
 }
 
 /// Trains TD3 online into `dir` (resuming from `dir/state` when `resume`). `make_env` builds
@@ -273,7 +231,7 @@ pub fn train_td3<E: Env>(
     }
     write_atomic(
         &config_path,
-        &toml::to_string(cfg).map_err(|e| run_err(&config_path, e))?,
+        &crate::run::tagged_toml(ALGO, cfg).map_err(|e| run_err(&config_path, e))?,
     )?;
     let mut records: Vec<CheckpointRecord> = std::fs::read_to_string(&ckpts)
         .unwrap_or_default()

@@ -7,10 +7,11 @@
 use std::path::{Path, PathBuf};
 
 use d3d_core::{Agent, EnvError};
-use tch::nn::{self, Module};
-use tch::{Device, Tensor};
+use tch::nn;
+use tch::Device;
 
-use crate::td3::Actor;
+use crate::actor::Actor;
+pub use crate::actor::{actor_forward, zero_filled};
 use crate::NnError;
 
 /// What a policy file needs besides its weights, and where it came from.
@@ -59,43 +60,6 @@ pub fn write_meta(weights: &Path, meta: &PolicyMeta) -> Result<(), NnError> {
     let mp = meta_path(weights);
     let text = serde_json::to_string_pretty(meta).map_err(|e| NnError::file(&mp, e))?;
     d3d_core::fsx::write_atomic(&mp, text.as_bytes()).map_err(|e| NnError::file(&mp, e))
-}
-
-/// obs [N][obs_dim] -> actions [N][act_dim] through `actor`, without gradients.
-pub fn actor_forward(
-    actor: &Actor,
-    obs: &[Vec<f64>],
-    obs_dim: usize,
-    device: Device,
-) -> Result<Vec<Vec<f32>>, NnError> {
-    if obs.is_empty() {
-        return Ok(Vec::new());
-    }
-    let mut flat = Vec::with_capacity(obs.len() * obs_dim);
-    for (i, o) in obs.iter().enumerate() {
-        if o.len() != obs_dim {
-            return Err(NnError::Invalid(format!(
-                "observation {i} has {} values, the policy takes {obs_dim}",
-                o.len()
-            )));
-        }
-        flat.extend(o.iter().map(|x| *x as f32));
-    }
-    let x = Tensor::from_slice(&flat)
-        .view([obs.len() as i64, obs_dim as i64])
-        .to_device(device);
-    let y = tch::no_grad(|| actor.forward(&x)).to_device(Device::Cpu);
-    let act_dim = y.size().get(1).copied().unwrap_or(0) as usize;
-    let v: Vec<f32> = Vec::try_from(y.flatten(0, -1))?;
-    Ok(v.chunks(act_dim.max(1)).map(<[f32]>::to_vec).collect())
-}
-
-/// The batch a deterministic actor sees: inactive or dropped envs get a zero observation (their
-/// action is ignored, or the caller wrapped the policy in [`d3d_core::HoldLast`]).
-pub fn zero_filled(obs: &[Option<Vec<f64>>], obs_dim: usize) -> Vec<Vec<f64>> {
-    obs.iter()
-        .map(|o| o.clone().unwrap_or_else(|| vec![0.0; obs_dim]))
-        .collect()
 }
 
 /// A loaded, frozen actor.

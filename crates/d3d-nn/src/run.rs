@@ -2,12 +2,29 @@
 //! (one JSON line per logging interval) and, at every checkpoint, `state.json` (the step and
 //! the data-sampling RNG), written atomically after the model's own files, so a folder always
 //! holds a consistent checkpoint to resume from.
+//!
+//! Every run folder's `config.toml` starts with `algo = "<tag>"` ([`ALGO_KEY`]), the
+//! algorithm that made it (each algorithm module's `ALGO`), so readers never guess it from
+//! the other keys; the configs' own types do not hold it.
 
 use std::path::{Path, PathBuf};
 
 use rand_chacha::ChaCha8Rng;
 
-use crate::online::{append_jsonl, run_err, truncate_jsonl, write_atomic, TrainError};
+use crate::training::{append_jsonl, run_err, truncate_jsonl, write_atomic, TrainError};
+
+/// The key of `config.toml` naming the algorithm of the run.
+pub const ALGO_KEY: &str = "algo";
+
+/// `cfg` as TOML with `algo = "<algo>"` as its first line: the text of a run's `config.toml`.
+pub fn tagged_toml(algo: &str, cfg: &impl serde::Serialize) -> Result<String, toml::ser::Error> {
+    let body = toml::to_string(cfg)?;
+    let tag = toml::to_string(&toml::Table::from_iter([(
+        ALGO_KEY.to_string(),
+        toml::Value::String(algo.to_string()),
+    )]))?;
+    Ok(format!("{tag}{body}"))
+}
 
 /// `state.json`: where a resumed run continues.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -83,9 +100,9 @@ impl RunFolder {
         Ok(st.rng)
     }
 
-    /// Writes the run's config.
-    pub fn write_config(&self, cfg: &impl serde::Serialize) -> Result<(), TrainError> {
-        let text = toml::to_string(cfg).map_err(|e| run_err(&self.config, e))?;
+    /// Writes the run's config, tagged with its algorithm ([`tagged_toml`]).
+    pub fn write_config(&self, algo: &str, cfg: &impl serde::Serialize) -> Result<(), TrainError> {
+        let text = tagged_toml(algo, cfg).map_err(|e| run_err(&self.config, e))?;
         write_atomic(&self.config, &text)
     }
 

@@ -18,10 +18,11 @@ use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+pub use crate::actor::{Actor, Critic};
 use crate::adam::Adam;
 use crate::checkpoint;
-use crate::mlp::Mlp;
 use crate::replay::TransitionBatch;
+pub use crate::training::soft_update;
 use crate::NnError;
 
 /// TD3 hyper-parameters (sfujim/TD3 defaults; the D3D paper trains its TD3 baseline with them).
@@ -67,67 +68,6 @@ impl Default for Td3Config {
             start_steps: 25_000,
             buffer_size: 1_000_000,
         }
-    }
-}
-
-/// The deterministic actor π(s) = mid + half · tanh(MLP(s)).
-#[derive(Debug)]
-pub struct Actor {
-    net: Mlp,
-    mid: Tensor,
-    half: Tensor,
-}
-
-impl Actor {
-    pub fn new(p: nn::Path, obs_dim: usize, low: &[f32], high: &[f32], hidden: &[i64]) -> Self {
-        let mut dims = vec![obs_dim as i64];
-        dims.extend_from_slice(hidden);
-        dims.push(low.len() as i64);
-        let mid: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (l + h)).collect();
-        let half: Vec<f32> = low.iter().zip(high).map(|(l, h)| 0.5 * (h - l)).collect();
-        let device = p.device();
-        Self {
-            net: Mlp::new(p, &dims),
-            mid: Tensor::from_slice(&mid).to_device(device),
-            half: Tensor::from_slice(&half).to_device(device),
-        }
-    }
-}
-
-impl Module for Actor {
-    /// obs: [batch, obs_dim] -> actions [batch, act_dim] within [low, high]
-    fn forward(&self, obs: &Tensor) -> Tensor {
-        self.net.forward(obs).tanh() * &self.half + &self.mid
-    }
-}
-
-/// Twin critics Q1(s, a), Q2(s, a).
-#[derive(Debug)]
-pub struct Critic {
-    q1: Mlp,
-    q2: Mlp,
-}
-
-impl Critic {
-    pub fn new(p: nn::Path, obs_dim: usize, act_dim: usize, hidden: &[i64]) -> Self {
-        let mut dims = vec![(obs_dim + act_dim) as i64];
-        dims.extend_from_slice(hidden);
-        dims.push(1);
-        Self {
-            q1: Mlp::new(&p / "q1", &dims),
-            q2: Mlp::new(&p / "q2", &dims),
-        }
-    }
-
-    /// obs: [batch, obs_dim], actions: [batch, act_dim] -> (Q1, Q2), each [batch, 1]
-    pub fn forward(&self, obs: &Tensor, actions: &Tensor) -> (Tensor, Tensor) {
-        let x = Tensor::cat(&[obs, actions], 1);
-        (self.q1.forward(&x), self.q2.forward(&x))
-    }
-
-    /// Q1 only (the actor's objective).
-    pub fn q1(&self, obs: &Tensor, actions: &Tensor) -> Tensor {
-        self.q1.forward(&Tensor::cat(&[obs, actions], 1))
     }
 }
 
@@ -226,7 +166,7 @@ impl Td3 {
 
     /// Deterministic actions for a batch: obs [N][obs_dim] -> [N][act_dim].
     pub fn act(&self, obs: &[Vec<f64>]) -> Result<Vec<Vec<f32>>, NnError> {
-        crate::policy::actor_forward(&self.actor, obs, self.obs_dim, self.device)
+        crate::actor::actor_forward(&self.actor, obs, self.obs_dim, self.device)
     }
 
     /// One TD3 update from a mini-batch.
@@ -343,18 +283,6 @@ impl Td3 {
     pub fn save_actor(&self, path: &Path) -> Result<(), NnError> {
         checkpoint::save(path, &[("actor", &self.actor_vs)])
     }
-}
-
-/// target ← τ·source + (1 − τ)·target, variable by variable (matched by name).
-pub fn soft_update(target: &mut nn::VarStore, source: &nn::VarStore, tau: f64) {
-    let src = source.variables();
-    tch::no_grad(|| {
-        for (name, mut t) in target.variables() {
-            if let Some(s) = src.get(&name) {
-                t.copy_(&(s * tau + &t * (1.0 - tau)));
-            }
-        }
-    });
 }
 
 /// A seeded RNG for exploration noise and sampling.

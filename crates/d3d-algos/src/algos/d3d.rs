@@ -1,0 +1,200 @@
+//! D3D (the paper's method, §III): a return-conditioned diffusion planner over states with
+//! inverse dynamics, trained offline (eq. 8), evaluated with Algorithm 1's `iterative` and
+//! `direct` estimation of dropped states (or `hold`). Networks and training: d3d-nn's
+//! `d3d` and `d3d_train`; Algorithm 1: d3d-core's `planning`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use d3d_core::planning::D3dAgent;
+use d3d_core::sequence::{narrow_dims, NormalizerKind};
+use d3d_core::{Agent, Dataset, Estimation};
+use d3d_nn::d3d::{read_config, D3dConfig, D3dModel, DiffusionPlanner};
+use d3d_nn::d3d_train::train_d3d;
+use d3d_nn::diffusion::Prediction;
+use d3d_nn::Preset;
+
+use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
+use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
+use crate::registry::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
+use crate::{Context, Result};
+
+/// The registered D3D.
+pub struct D3d;
+pub static D3D: D3d = D3d;
+
+impl RunConfig for D3dConfig {
+    const WHAT: &'static str = "D3D";
+    run_config_fields!();
+    fn from_preset(preset: Preset, env: &str, _tag: &str) -> Self {
+        preset.config(env)
+    }
+    fn read_run(dir: &Path) -> Result<Self> {
+        Ok(read_config(dir)?)
+    }
+    fn check(&self, _tag: &str) -> Result<()> {
+        Ok(self.validate()?)
+    }
+}
+
+impl Algorithm for D3d {
+    fn algo(&self) -> Algo {
+        Algo::D3d
+    }
+    fn name(&self) -> &'static str {
+        "D3D"
+    }
+    fn tag(&self) -> &'static str {
+        d3d_nn::d3d::ALGO
+    }
+
+    fn check_config_file(&self, env: &str, path: &Path) -> Result<()> {
+        crate::config::read_config_file::<D3dConfig>(self.tag(), env, path).map(drop)
+    }
+
+    fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool> {
+        same_config::<D3dConfig>(self.tag(), env, dir, choice)
+    }
+
+    fn train(
+        &self,
+        req: &TrainRequest,
+        progress: &mut dyn FnMut(&TrainProgress),
+        warn: &mut dyn FnMut(&str),
+    ) -> Result<TrainSummary> {
+        let cfg: D3dConfig =
+            resolve_config(self.tag(), &req.spec.id, req.out, req.resume, &req.config)?;
+        if cfg.normalizer == NormalizerKind::Cdf && cfg.prediction == Prediction::Epsilon {
+            if let Some(w) = narrow_dims_warning(req.dataset_path, req.dataset) {
+                warn(&w);
+            }
+        }
+        let id = &req.spec.id;
+        let model = train_d3d(
+            &cfg,
+            req.dataset,
+            req.out,
+            req.resume,
+            req.device,
+            &mut |p| {
+                let message = (p.step.is_multiple_of(50) || p.step == p.total).then(|| {
+                    format!(
+                        "{id} diffusion {:.4} inverse {:.4}",
+                        p.losses.diffusion, p.losses.inverse
+                    )
+                });
+                progress(&TrainProgress {
+                    step: p.step,
+                    total: p.total,
+                    message,
+                });
+            },
+        )
+        .context_with(|| format!("--out {}", req.out.display()))?;
+        Ok(TrainSummary {
+            steps: model.step(),
+            line: format!(
+                "{id} D3D ({:?} preset, seed {}): {} steps in {}",
+                cfg.preset,
+                cfg.seed,
+                model.step(),
+                req.out.display()
+            ),
+        })
+    }
+
+    fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
+        let origin = format!("--run {}", dir.display());
+        let mut model = D3dModel::load(dir, opts.device, false).context_with(|| &origin)?;
+        if let Some(s) = &opts.sampler {
+            model.cfg.sampler.sampler = s.clone();
+        }
+        if let Some(w) = opts.warm_start {
+            model.cfg.sampler.warm_start = w;
+        }
+        model
+            .cfg
+            .validate()
+            .context_with(|| "--sampler/--warm-start")?;
+        let sampler = model.cfg.sampler.clone();
+        let (env, dims) = (
+            model.cfg.env.clone(),
+            (model.meta.obs_dim, model.meta.act_dim),
+        );
+        let mut planner = DiffusionPlanner::new(model);
+        if let Some(r) = opts.target_return {
+            planner = planner
+                .with_target_return(r)
+                .context_with(|| "--target-return")?;
+        }
+        let target_return = planner.target_return;
+        let warm = sampler
+            .warm_start
+            .map_or("off".into(), |w| format!("{}:{}", w.k0, w.steps));
+        let mut extra = BTreeMap::new();
+        extra.insert("run".into(), dir.display().to_string().into());
+        extra.insert("target_return".into(), target_return.into());
+        extra.insert("sampler".into(), sampler.sampler.to_string().into());
+        extra.insert(
+            "warm_start".into(),
+            serde_json::to_value(sampler.warm_start).unwrap_or_default(),
+        );
+        Ok(LoadedAgent {
+            algo: self.tag().into(),
+            name: self.name().into(),
+            summary: format!(
+                "D3D run {}, target return {target_return}, sampler {} (warm start {warm})",
+                dir.display(),
+                sampler.sampler
+            ),
+            origin,
+            env_rule: EnvRule::Run { env },
+            dims: Some(dims),
+            use_contact_forces: None,
+            extra,
+            agent: Box::new(D3dEval(D3dAgent::new(planner, Estimation::Iterative)?)),
+        })
+    }
+}
+
+/// Algorithm 1 over the diffusion planner, one estimation mode per setting.
+struct D3dEval(D3dAgent<DiffusionPlanner>);
+
+impl EvalAgent for D3dEval {
+    fn estimations(&self) -> &[Estimation] {
+        &Estimation::ALL
+    }
+
+    fn set_action_bounds(&mut self, low: &[f32], high: &[f32]) {
+        self.0.planner.action_bounds = Some((low.to_vec(), high.to_vec()));
+    }
+
+    fn setting(&mut self, estimation: Estimation, seed: u64) -> Result<&mut dyn Agent> {
+        self.0.estimation = estimation;
+        // the sampler's noise comes from libtorch's generator, seeded per setting
+        tch::manual_seed(seed as i64);
+        Ok(&mut self.0)
+    }
+}
+
+/// Dimensions the `cdf` normalizer stretches from a tiny range over most of [−1, 1]
+/// ([`narrow_dims`]: central 90% within 5% of the range): a warning naming them, for an
+/// ε-predicting model.
+fn narrow_dims_warning(path: &Path, ds: &Dataset) -> Option<String> {
+    let narrow = narrow_dims(&ds.observations, ds.obs_dim, 0.05);
+    if narrow.is_empty() {
+        return None;
+    }
+    let dims: Vec<String> = narrow
+        .iter()
+        .map(|(j, share)| format!("{j} ({:.1}%)", 100.0 * share))
+        .collect();
+    Some(format!(
+        "--dataset {}: 90% of the values of dims {} lie in under 5% of their range; the `cdf` \
+         normalizer stretches them (and their jitter) over most of [-1, 1], which made our \
+         ε-predicting Walker2d expert model plan worse than holding the state; \
+         `prediction = \"x0\"` in a --config fixed that (docs/notes/d3d-walker2d-diagnosis.md)",
+        path.display(),
+        dims.join(", ")
+    ))
+}

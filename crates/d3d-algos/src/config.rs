@@ -1,0 +1,155 @@
+//! How a run's config is made: from a config file (the TOML of a run's `config.toml`), else
+//! from a preset, with `steps` and `seed` on top; on resume the run's own config, checked
+//! against what was asked. One generic path for every algorithm's config type.
+
+use std::path::Path;
+
+use d3d_nn::Preset;
+use serde::de::DeserializeOwned;
+
+use crate::registry::ConfigChoice;
+use crate::{AlgoError, Context, Result};
+
+/// What config resolution needs to know of an algorithm's config type.
+pub trait RunConfig: DeserializeOwned + serde::Serialize {
+    /// The algorithm's name in messages.
+    const WHAT: &'static str;
+    fn env(&self) -> &str;
+    fn preset(&self) -> Preset;
+    fn seed(&self) -> u64;
+    fn set_seed(&mut self, seed: u64);
+    fn set_steps(&mut self, steps: usize);
+    /// The preset's config for `env`, for the algorithm of `tag` (DT and DeFog share a type).
+    fn from_preset(preset: Preset, env: &str, tag: &str) -> Self;
+    /// The saved config of a run folder.
+    fn read_run(dir: &Path) -> Result<Self>;
+    /// A config file's own checks: its values, and that it makes the algorithm of `tag`.
+    fn check(&self, tag: &str) -> Result<()>;
+}
+
+/// A config file for `tag`'s algorithm on `env`: read, parsed, made for `env` (and, where it
+/// has an `algo` key, for `tag`), passing the config's own checks. The errors name no flag:
+/// the caller adds it.
+pub fn read_config_file<C: RunConfig>(tag: &str, env: &str, path: &Path) -> Result<C> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| AlgoError::input(format!("cannot read: {e}")))?;
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| AlgoError::input(format!("not a {} config: {e}", C::WHAT)))?;
+    if let Some(algo) = table.remove(d3d_nn::run::ALGO_KEY) {
+        let name = crate::Algo::from_tag(tag).map_or(tag, |a| a.name());
+        crate::ensure!(
+            algo.as_str() == Some(tag),
+            "algo = {algo} does not make a {name} model (give --algo {})",
+            algo.as_str().unwrap_or("?")
+        );
+    }
+    let cfg: C = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e| AlgoError::input(format!("not a {} config: {e}", C::WHAT)))?;
+    crate::ensure!(
+        cfg.env() == env,
+        "the config is for {}, not {env}",
+        cfg.env()
+    );
+    cfg.check(tag)?;
+    Ok(cfg)
+}
+
+/// The config of a new run: the config file, else the preset's (seed 0 unless given); a given
+/// seed replaces the file's.
+pub fn new_config<C: RunConfig>(tag: &str, env: &str, choice: &ConfigChoice) -> Result<C> {
+    let mut cfg = match choice.file {
+        Some(path) => read_config_file::<C>(tag, env, path)
+            .context_with(|| format!("--config {}", path.display()))?,
+        None => C::from_preset(choice.preset.unwrap_or(Preset::Cpu), env, tag),
+    };
+    if let Some(s) = choice.seed {
+        cfg.set_seed(s);
+    } else if choice.file.is_none() {
+        cfg.set_seed(0);
+    }
+    if let Some(s) = choice.steps {
+        cfg.set_steps(s);
+    }
+    Ok(cfg)
+}
+
+/// Whether the run in `dir` has the config [`new_config`] gives (compared after parsing, so a
+/// file that leaves keys to their defaults matches the run's written-out config).
+pub fn same_config<C: RunConfig>(
+    tag: &str,
+    env: &str,
+    dir: &Path,
+    choice: &ConfigChoice,
+) -> Result<bool> {
+    let run = C::read_run(dir)?;
+    let want = new_config::<C>(tag, env, choice)?;
+    let value = |c: &C| toml::Value::try_from(c).map_err(AlgoError::input);
+    Ok(value(&run)? == value(&want)?)
+}
+
+/// The config a training run uses: the run's own on resume (checked against the preset and
+/// seed asked for), else [`new_config`]; then `steps`.
+pub fn resolve_config<C: RunConfig>(
+    tag: &str,
+    env: &str,
+    out: &Path,
+    resume: bool,
+    choice: &ConfigChoice,
+) -> Result<C> {
+    let o = out.display();
+    let resuming = resume && out.join(d3d_nn::d3d::CONFIG_FILE).is_file();
+    crate::ensure!(
+        !(resuming && choice.file.is_some()),
+        "--config: a resumed run keeps the config.toml in --out {o}"
+    );
+    if !resuming {
+        return new_config(tag, env, choice);
+    }
+    let mut cfg = C::read_run(out).context_with(|| format!("--out {o}"))?;
+    crate::ensure!(
+        cfg.env() == env,
+        "--out {o}: the run is for {}, not {env}",
+        cfg.env()
+    );
+    if let Some(p) = choice.preset {
+        crate::ensure!(
+            p == cfg.preset(),
+            "--preset: the run in {o} uses {:?}",
+            cfg.preset()
+        );
+    }
+    if let Some(s) = choice.seed {
+        crate::ensure!(
+            s == cfg.seed(),
+            "--seed: the run in {o} uses seed {}",
+            cfg.seed()
+        );
+    }
+    if let Some(s) = choice.steps {
+        cfg.set_steps(s);
+    }
+    Ok(cfg)
+}
+
+/// The accessors of a config with `env`, `preset`, `seed` and `train_steps` fields.
+macro_rules! run_config_fields {
+    () => {
+        fn env(&self) -> &str {
+            &self.env
+        }
+        fn preset(&self) -> d3d_nn::Preset {
+            self.preset
+        }
+        fn seed(&self) -> u64 {
+            self.seed
+        }
+        fn set_seed(&mut self, seed: u64) {
+            self.seed = seed;
+        }
+        fn set_steps(&mut self, steps: usize) {
+            self.train_steps = steps;
+        }
+    };
+}
+pub(crate) use run_config_fields;

@@ -1,0 +1,80 @@
+//! d3d-algos: the algorithms layer of d3d, between the networks (d3d-nn) and the front ends
+//! (the `d3d` binary, the experiment grid, Python).
+//!
+//! - [`registry`] — [`Algo`], the [`Algorithm`] trait every algorithm implements (configs and
+//!   presets, training into a run folder, an agent from a run folder) and [`algo_of`], which
+//!   tells a run folder's algorithm from its `config.toml`.
+//! - [`evaluate`](mod@evaluate) — evaluation under the RDMDP frame-drop protocol as one call:
+//!   an [`EvalSpec`] and a [`LoadedAgent`] in, an [`EvalReport`] out.
+//! - [`report`] — [`EvalReport`], the results file every writer and reader shares.
+//! - [`config`] — how a run's config is made from a preset, a config file or the run itself.
+//! - [`policies`] — the shipped policies (TD3 `expert` / `medium` per task) and policy files.
+//! - [`runtime`] — process settings: MKL's pinned code path, `--device` strings.
+//! - [`algos`] — one file per algorithm, registered in [`registry`].
+
+pub mod algos;
+pub mod config;
+pub mod evaluate;
+pub mod policies;
+pub mod registry;
+pub mod report;
+pub mod runtime;
+
+pub use evaluate::{
+    evaluate, EnvBinding, EvalAgent, EvalProgress, EvalSpec, LoadOptions, LoadedAgent,
+};
+pub use registry::{algo_of, Algo, Algorithm, TrainProgress, TrainRequest, TrainSummary};
+pub use report::EvalReport;
+
+/// Errors of the algorithms layer: each names the file or option and what is wrong with it.
+#[derive(Debug, thiserror::Error)]
+pub enum AlgoError {
+    #[error(transparent)]
+    Nn(#[from] d3d_nn::NnError),
+    #[error(transparent)]
+    Train(#[from] d3d_nn::online::TrainError),
+    #[error(transparent)]
+    Env(#[from] d3d_core::EnvError),
+    /// Bad input; the message names the file or option.
+    #[error("{0}")]
+    Input(String),
+    /// `context: error` (what the error happened to, e.g. a flag or a file).
+    #[error("{context}: {source}")]
+    Context {
+        context: String,
+        source: Box<AlgoError>,
+    },
+}
+
+impl AlgoError {
+    /// A bad-input error with `message`.
+    pub fn input(message: impl std::fmt::Display) -> Self {
+        Self::Input(message.to_string())
+    }
+}
+
+pub type Result<T, E = AlgoError> = std::result::Result<T, E>;
+
+/// Adds what an error happened to (`context: error`), as anyhow's `with_context` does.
+pub trait Context<T> {
+    fn context_with<C: std::fmt::Display>(self, context: impl FnOnce() -> C) -> Result<T>;
+}
+
+impl<T, E: Into<AlgoError>> Context<T> for std::result::Result<T, E> {
+    fn context_with<C: std::fmt::Display>(self, context: impl FnOnce() -> C) -> Result<T> {
+        self.map_err(|e| AlgoError::Context {
+            context: context().to_string(),
+            source: Box::new(e.into()),
+        })
+    }
+}
+
+/// Returns `Err(AlgoError::Input(..))` with a formatted message unless `cond` holds.
+macro_rules! ensure {
+    ($cond:expr, $($msg:tt)+) => {
+        if !$cond {
+            return Err($crate::AlgoError::Input(format!($($msg)+)));
+        }
+    };
+}
+pub(crate) use ensure;

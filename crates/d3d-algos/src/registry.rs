@@ -1,0 +1,311 @@
+//! The algorithm registry: [`Algo`] names every algorithm d3d trains or evaluates, and
+//! [`Algo::get`] gives its [`Algorithm`], the one trait through which `train`, `eval`, the
+//! sweep and Python reach it. Adding an algorithm is one file under `algos/` (its config,
+//! presets, training and agent, on top of d3d-nn's building blocks) and one variant here.
+//!
+//! A run folder's `config.toml` names its algorithm in its `algo` key; [`algo_of`] reads it,
+//! and recognises the folders written before the key existed from their other keys, here only.
+
+use std::path::Path;
+
+use d3d_core::{Dataset, EnvSpec};
+use d3d_nn::Preset;
+
+use crate::evaluate::{LoadOptions, LoadedAgent};
+use crate::{algos, AlgoError, Result};
+
+/// Every algorithm of the registry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// D3D: diffusion planner over states + inverse dynamics (the paper's method).
+    D3d,
+    /// Decision Transformer (Chen et al. 2021; CORL's defaults): sees the last received
+    /// observation when a frame is dropped.
+    Dt,
+    /// DeFog (Hu et al. 2023): DT with a drop-span embedding, trained on randomly dropped
+    /// frames, then fine-tuned with all but the span embedding and the head frozen.
+    Defog,
+    /// Behaviour cloning (CORL's BC): an MLP actor fitted to the dataset's actions; its
+    /// `policy.safetensors` is a policy file for `d3d eval --policy` / `d3d collect --policy`.
+    Bc,
+    /// TD3 (Fujimoto et al. 2018), trained online (`d3d train-online td3`); its policy files
+    /// are the frozen baseline and the data collector.
+    Td3,
+}
+
+impl Algo {
+    /// Every algorithm, in the order tables list them.
+    pub const ALL: [Algo; 5] = [Algo::D3d, Algo::Dt, Algo::Defog, Algo::Bc, Algo::Td3];
+
+    /// The algorithm's implementation.
+    pub fn get(self) -> &'static dyn Algorithm {
+        match self {
+            Algo::D3d => &algos::d3d::D3D,
+            Algo::Dt => &algos::dt::DT,
+            Algo::Defog => &algos::dt::DEFOG,
+            Algo::Bc => &algos::bc::BC,
+            Algo::Td3 => &algos::td3::TD3,
+        }
+    }
+
+    /// The name as the papers write it (D3D, DT, DeFog, BC, TD3).
+    pub fn name(self) -> &'static str {
+        self.get().name()
+    }
+
+    /// The `algo` tag of its run folders and reports (`d3d`, `dt`, ...).
+    pub fn tag(self) -> &'static str {
+        self.get().tag()
+    }
+
+    /// The algorithm of a tag.
+    pub fn from_tag(tag: &str) -> Option<Algo> {
+        Self::ALL.into_iter().find(|a| a.tag() == tag)
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a new run's config is chosen: a config file, else a preset (`cpu` by default); `steps`
+/// and `seed` override either. On resume the run's own config is kept (`preset` and `seed`
+/// must then agree with it; `steps` may raise its length).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConfigChoice<'a> {
+    pub preset: Option<Preset>,
+    pub file: Option<&'a Path>,
+    pub steps: Option<usize>,
+    pub seed: Option<u64>,
+}
+
+/// One offline training run.
+pub struct TrainRequest<'a> {
+    /// The task (its dims are the dataset's).
+    pub spec: &'a EnvSpec,
+    /// Ant: the observation layout of the dataset.
+    pub use_contact_forces: Option<bool>,
+    pub dataset: &'a Dataset,
+    /// Where the dataset came from (for messages).
+    pub dataset_path: &'a Path,
+    /// The run folder.
+    pub out: &'a Path,
+    /// Continue the run in `out` from its last checkpoint.
+    pub resume: bool,
+    pub config: ConfigChoice<'a>,
+    pub device: tch::Device,
+    /// The command line that started the run (recorded in policy files).
+    pub command: String,
+}
+
+/// What a progress display sees after every training step.
+#[derive(Debug, Clone, Default)]
+pub struct TrainProgress {
+    pub step: usize,
+    pub total: usize,
+    /// A status line (losses), at the algorithm's interval.
+    pub message: Option<String>,
+}
+
+/// The end of a training run.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps the model has now.
+    pub steps: usize,
+    /// One line for the user (algorithm, preset, seed, steps, where).
+    pub line: String,
+}
+
+/// One algorithm: its configs and presets, its training, its agent.
+pub trait Algorithm: Sync {
+    fn algo(&self) -> Algo;
+    /// The name as papers write it.
+    fn name(&self) -> &'static str;
+    /// The `algo` tag of its run folders (d3d-nn's `ALGO` constant of the algorithm).
+    fn tag(&self) -> &'static str;
+    /// Trained offline on a dataset by [`Algorithm::train`] (TD3: online, by `train-online`).
+    fn offline(&self) -> bool {
+        true
+    }
+    /// Checks a config file as `train` would take it for `env`, before anything runs.
+    fn check_config_file(&self, env: &str, path: &Path) -> Result<()>;
+    /// Whether the run in `dir` has the config a new run would get from `choice` on `env`
+    /// (compared after parsing, so keys left to their defaults match).
+    fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool>;
+    /// Trains into `req.out` (resuming its last checkpoint when asked), reporting progress
+    /// and warnings (e.g. about the dataset) as it goes.
+    fn train(
+        &self,
+        req: &TrainRequest,
+        progress: &mut dyn FnMut(&TrainProgress),
+        warn: &mut dyn FnMut(&str),
+    ) -> Result<TrainSummary>;
+    /// The agent of the run in `dir`, ready for [`crate::evaluate()`].
+    fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent>;
+}
+
+/// Trains `algo` as `req` asks, after checking that `req.out` holds no other algorithm's run.
+pub fn train(
+    algo: Algo,
+    req: &TrainRequest,
+    progress: &mut dyn FnMut(&TrainProgress),
+    warn: &mut dyn FnMut(&str),
+) -> Result<TrainSummary> {
+    check_folder_algo(req.out, algo, "--out", &format!("--algo {}", algo.name()))?;
+    let a = algo.get();
+    crate::ensure!(
+        a.offline(),
+        "--algo {}: {} trains online; use `d3d train-online {}`",
+        a.tag(),
+        a.name(),
+        a.tag()
+    );
+    a.train(req, progress, warn)
+}
+
+/// Refuses a folder that already holds a run of another algorithm than `algo` (`what` names
+/// the folder's flag, `wanted` what was asked for); an empty or new folder passes.
+pub fn check_folder_algo(dir: &Path, algo: Algo, what: &str, wanted: &str) -> Result<()> {
+    if !dir.join(d3d_nn::d3d::CONFIG_FILE).is_file() {
+        return Ok(());
+    }
+    let kind = algo_of(dir)?;
+    crate::ensure!(
+        kind == algo,
+        "{what} {}: holds a {} run, not {wanted}",
+        dir.display(),
+        kind.name()
+    );
+    Ok(())
+}
+
+/// Which algorithm made the run folder `dir`: its `config.toml`'s `algo` key, or, in folders
+/// written before that key, what the other keys show.
+pub fn algo_of(dir: &Path) -> Result<Algo> {
+    let path = dir.join(d3d_nn::d3d::CONFIG_FILE);
+    let p = path.display();
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        AlgoError::input(format!(
+            "{p}: cannot read (not a `d3d train` run folder): {e}"
+        ))
+    })?;
+    let table: toml::Table = toml::from_str(&text)
+        .map_err(|e| AlgoError::input(format!("{p}: not a run config: {e}")))?;
+    match table.get(d3d_nn::run::ALGO_KEY) {
+        Some(toml::Value::String(tag)) => Algo::from_tag(tag).ok_or_else(|| {
+            AlgoError::input(format!(
+                "{p}: algo = \"{tag}\" is none of {}",
+                Algo::ALL.map(|a| a.tag()).join(", ")
+            ))
+        }),
+        Some(other) => Err(AlgoError::input(format!(
+            "{p}: algo must be a string, not {other}"
+        ))),
+        None => legacy_algo(&table).ok_or_else(|| {
+            AlgoError::input(format!("{p}: not a D3D, DT/DeFog, BC or TD3 run config"))
+        }),
+    }
+}
+
+/// The algorithm of a config without an `algo` key, from the keys only it has.
+fn legacy_algo(table: &toml::Table) -> Option<Algo> {
+    if table.contains_key("horizon") && table.contains_key("diffusion_steps") {
+        Some(Algo::D3d)
+    } else if table.contains_key("context") {
+        Some(match table.get("drop_span_embedding") {
+            Some(toml::Value::Boolean(true)) => Algo::Defog,
+            _ => Algo::Dt,
+        })
+    } else if table.contains_key("td3") && table.contains_key("eval_interval") {
+        Some(Algo::Td3)
+    } else {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tags_are_the_serde_names_and_round_trip() {
+        for a in Algo::ALL {
+            let json = serde_json::to_string(&a).unwrap_or_default();
+            assert_eq!(json, format!("\"{}\"", a.tag()), "{a:?}");
+            assert_eq!(Algo::from_tag(a.tag()), Some(a));
+            assert_eq!(a.get().algo(), a);
+        }
+        assert_eq!(Algo::from_tag("ppo"), None);
+    }
+
+    fn folder(config: &str) -> tempfile::TempDir {
+        let dir = tempfile::tempdir().expect("tempdir");
+        std::fs::write(dir.path().join("config.toml"), config).expect("write");
+        dir
+    }
+
+    #[test]
+    fn the_algo_key_decides_and_old_folders_are_recognised() {
+        let cases = [
+            ("algo = \"defog\"\ncontext = 20\n", Algo::Defog),
+            ("algo = \"td3\"\n", Algo::Td3),
+            (
+                "env = \"Hopper-v4\"\nhorizon = 32\ndiffusion_steps = 100\n",
+                Algo::D3d,
+            ),
+            ("context = 20\ndrop_span_embedding = false\n", Algo::Dt),
+            ("context = 20\ndrop_span_embedding = true\n", Algo::Defog),
+            ("algo = \"bc\"\nhidden = [256]\n", Algo::Bc),
+            (
+                "env = \"Hopper-v4\"\neval_interval = 5000\n[td3]\ntau = 0.005\n",
+                Algo::Td3,
+            ),
+        ];
+        for (text, want) in cases {
+            let dir = folder(text);
+            assert_eq!(algo_of(dir.path()).ok(), Some(want), "{text}");
+        }
+        for (text, says) in [
+            (
+                "algo = \"ppo\"\n",
+                "algo = \"ppo\" is none of d3d, dt, defog, bc, td3",
+            ),
+            ("algo = 3\n", "algo must be a string"),
+            (
+                "env = \"Hopper-v4\"\n",
+                "not a D3D, DT/DeFog, BC or TD3 run config",
+            ),
+            ("[[[", "not a run config"),
+        ] {
+            let dir = folder(text);
+            let e = algo_of(dir.path())
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(e.contains(says), "{text}: {e}");
+        }
+        let none = tempfile::tempdir().expect("tempdir");
+        let e = algo_of(none.path())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(e.contains("not a `d3d train` run folder"), "{e}");
+    }
+
+    #[test]
+    fn a_folder_of_another_algorithm_is_refused() {
+        let dir = folder("algo = \"d3d\"\n");
+        let e = check_folder_algo(dir.path(), Algo::Td3, "--out", "a TD3 run")
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(e.contains("holds a D3D run, not a TD3 run"), "{e}");
+        assert!(check_folder_algo(dir.path(), Algo::D3d, "--out", "-").is_ok());
+        let empty = tempfile::tempdir().expect("tempdir");
+        assert!(check_folder_algo(empty.path(), Algo::Td3, "--out", "-").is_ok());
+    }
+}
