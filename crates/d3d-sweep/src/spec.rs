@@ -122,6 +122,100 @@ pub struct Sweep {
 // ---------------------------------------------------------------------------------------------
 // Reading the sweep file
 
+/// The sweep file as written: every key typed, no other key allowed. [`parse`] reads it in
+/// one pass (the types, then the values and how they fit together) into a [`Sweep`].
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// The folder of the cells, tables and figures.
+    pub out: String,
+    /// Drop rates μ, each in [0, 1), none twice.
+    pub drop_rates: Vec<f64>,
+    /// Training seeds, none twice.
+    pub seeds: Vec<u64>,
+    /// Evaluation episodes per (cell, drop rate); default 10.
+    #[serde(default)]
+    pub episodes: Option<usize>,
+    /// Seed of the evaluation episodes and their drops; default 0.
+    #[serde(default)]
+    pub eval_seed: Option<u64>,
+    /// Cells at once; default the number of cores.
+    #[serde(default)]
+    pub jobs: Option<usize>,
+    /// A cost table of this machine, before the built-in one.
+    #[serde(default)]
+    pub costs: Option<String>,
+    pub tasks: Vec<TaskFile>,
+    pub algos: Vec<AlgoFile>,
+}
+
+/// A `[[tasks]]` entry.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskFile {
+    /// Gymnasium ID.
+    pub env: String,
+    /// `name = "path"` (D4RL HDF5 file or Minari folder), in the file's order.
+    #[serde(default)]
+    pub datasets: Option<toml::Value>,
+}
+
+/// An `[[algos]]` entry.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlgoFile {
+    pub label: String,
+    pub algo: Algo,
+    #[serde(default)]
+    pub preset: Option<Preset>,
+    #[serde(default)]
+    pub steps: Option<usize>,
+    #[serde(default)]
+    pub estimation: Option<Vec<Estimation>>,
+    #[serde(default)]
+    pub policy: Option<String>,
+    /// `{ "ENV/DATASET" = "RUN_DIR" }`.
+    #[serde(default)]
+    pub runs: Option<toml::Value>,
+    /// `{ "ENV" = "CONFIG.toml" }`.
+    #[serde(default)]
+    pub configs: Option<toml::Value>,
+}
+
+/// A type error of the sweep file as `key `PATH`: message` (serde's "unknown field" and
+/// "missing field" said as the key they are about).
+fn type_error(file: &str, e: serde_path_to_error::Error<toml::de::Error>) -> anyhow::Error {
+    let path = e.path().to_string();
+    let path = if path == "." { String::new() } else { path };
+    let at = |name: &str| {
+        if path.is_empty() {
+            name.to_string()
+        } else {
+            format!("{path}.{name}")
+        }
+    };
+    let msg = e.inner().message().to_string();
+    let quoted = |rest: &str| rest.split('`').next().unwrap_or("").to_string();
+    let (key, msg) = if let Some(rest) = msg.strip_prefix("unknown field `") {
+        let name = quoted(rest);
+        let known: Vec<&str> = rest
+            .split_once("expected")
+            .map(|(_, k)| k.split('`').skip(1).step_by(2).collect())
+            .unwrap_or_default();
+        let key = if path.ends_with(&name) {
+            path.clone()
+        } else {
+            at(&name)
+        };
+        (key, format!("unknown key (known: {})", known.join(", ")))
+    } else if let Some(rest) = msg.strip_prefix("missing field `") {
+        (at(&quoted(rest)), "missing".to_string())
+    } else {
+        (path, msg)
+    };
+    anyhow!("sweep file {file}: key `{key}`: {msg}")
+}
+
 /// One TOML table of the sweep file and its dotted key path (for errors naming the key).
 pub(crate) struct Keys<'a> {
     pub(crate) file: &'a str,
@@ -142,58 +236,14 @@ impl<'a> Keys<'a> {
         anyhow!("sweep file {}: key `{}`: {msg}", self.file, self.name(key))
     }
 
-    fn get<T: DeserializeOwned>(&self, key: &str) -> Result<Option<T>> {
-        self.table
-            .get(key)
-            .map(|v| {
-                v.clone()
-                    .try_into::<T>()
-                    .map_err(|e| self.error(key, e.message()))
-            })
-            .transpose()
-    }
-
     fn need<T: DeserializeOwned>(&self, key: &str) -> Result<T> {
-        self.get(key)?.ok_or_else(|| self.error(key, "missing"))
-    }
-
-    fn has(&self, key: &str) -> bool {
-        self.table.contains_key(key)
-    }
-
-    /// Errors on the first key not in `allowed`.
-    fn allow(&self, allowed: &[&str]) -> Result<()> {
-        match self.table.keys().find(|k| !allowed.contains(&k.as_str())) {
-            Some(k) => Err(self.error(k, format!("unknown key (known: {})", allowed.join(", ")))),
-            None => Ok(()),
-        }
-    }
-
-    /// A required, non-empty array of tables (`[[key]]`).
-    fn tables(&self, key: &str) -> Result<Vec<Keys<'a>>> {
         let v = self
             .table
             .get(key)
             .ok_or_else(|| self.error(key, "missing"))?;
-        let arr = v
-            .as_array()
-            .ok_or_else(|| self.error(key, "must be an array of tables ([[...]])"))?;
-        if arr.is_empty() {
-            return Err(self.error(key, "must not be empty"));
-        }
-        arr.iter()
-            .enumerate()
-            .map(|(i, v)| {
-                let at = format!("{}[{i}]", self.name(key));
-                v.as_table()
-                    .map(|table| Keys {
-                        file: self.file,
-                        at: at.clone(),
-                        table,
-                    })
-                    .ok_or_else(|| anyhow!("sweep file {}: key `{at}`: must be a table", self.file))
-            })
-            .collect()
+        v.clone()
+            .try_into::<T>()
+            .map_err(|e| self.error(key, e.message()))
     }
 }
 
@@ -247,34 +297,34 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
             .unwrap_or_default();
         anyhow!("sweep file {file}: {line}{}", e.message())
     })?;
+    let raw: SweepFile = serde_path_to_error::deserialize(toml::Value::Table(root.clone()))
+        .map_err(|e| type_error(&file, e))?;
     let top = Keys {
         file: &file,
         at: String::new(),
         table: &root,
     };
-    top.allow(&[
-        "out",
-        "drop_rates",
-        "seeds",
-        "episodes",
-        "eval_seed",
-        "jobs",
-        "costs",
-        "tasks",
-        "algos",
-    ])?;
-    let out: String = top.need("out")?;
+    let entries = |key: &str| -> Vec<&toml::Table> {
+        root.get(key)
+            .and_then(toml::Value::as_array)
+            .map(|a| a.iter().filter_map(toml::Value::as_table).collect())
+            .unwrap_or_default()
+    };
+    let keys_of = |key: &str, i: usize, table| Keys {
+        file: &file,
+        at: format!("{key}[{i}]"),
+        table,
+    };
+    let out = raw.out;
     if out.is_empty() {
         return Err(top.error("out", "must not be empty"));
     }
-    let rates: Vec<toml::Value> = top.need("drop_rates")?;
-    if rates.is_empty() {
+    if raw.drop_rates.is_empty() {
         return Err(top.error("drop_rates", "must not be empty"));
     }
     let mut drop_rates: Vec<f64> = Vec::new();
-    for (i, v) in rates.into_iter().enumerate() {
+    for (i, &r) in raw.drop_rates.iter().enumerate() {
         let key = format!("drop_rates[{i}]");
-        let r: f64 = v.try_into().map_err(|e| top.error(&key, e.message()))?;
         if !(r.is_finite() && (0.0..1.0).contains(&r)) {
             return Err(top.error(&key, format!("{r} is outside [0, 1)")));
         }
@@ -283,7 +333,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
         }
         drop_rates.push(r);
     }
-    let seeds: Vec<u64> = top.need("seeds")?;
+    let seeds = raw.seeds;
     if seeds.is_empty() {
         return Err(top.error("seeds", "must not be empty"));
     }
@@ -294,67 +344,72 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
     {
         return Err(top.error("seeds", format!("{} is listed twice", s.1)));
     }
-    let episodes: usize = top.get("episodes")?.unwrap_or(10);
+    let episodes = raw.episodes.unwrap_or(10);
     if episodes == 0 {
         return Err(top.error("episodes", "must be at least 1"));
     }
-    let eval_seed: u64 = top.get("eval_seed")?.unwrap_or(0);
-    let jobs: Option<usize> = top.get("jobs")?;
+    let eval_seed = raw.eval_seed.unwrap_or(0);
+    let jobs = raw.jobs;
     if jobs == Some(0) {
         return Err(top.error("jobs", "must be at least 1"));
     }
-    let costs = match top.get::<String>("costs")? {
+    let costs = match &raw.costs {
         None => None,
         Some(p) => Some(
-            crate::costs::CostTable::read(Path::new(&p))
+            crate::costs::CostTable::read(Path::new(p))
                 .map_err(|e| top.error("costs", crate::one_line(&e)))?,
         ),
     };
+    for key in ["algos", "tasks"] {
+        if entries(key).is_empty() {
+            return Err(top.error(key, "must not be empty"));
+        }
+    }
 
     let mut algos: Vec<AlgoSpec> = Vec::new();
-    let algo_keys = top.tables("algos")?;
-    for a in &algo_keys {
-        a.allow(&[
-            "label",
-            "algo",
-            "preset",
-            "steps",
-            "estimation",
-            "policy",
-            "runs",
-            "configs",
-        ])?;
-        let label: String = a.need("label")?;
+    let algo_tables = entries("algos");
+    let algo_keys: Vec<Keys> = algo_tables
+        .iter()
+        .enumerate()
+        .map(|(i, t)| keys_of("algos", i, t))
+        .collect();
+    for (a, raw) in algo_keys.iter().zip(raw.algos) {
+        let AlgoFile {
+            label,
+            algo,
+            preset,
+            steps,
+            estimation,
+            policy,
+            runs,
+            configs,
+        } = raw;
         check_name(a, "label", &label)?;
         if algos.iter().any(|o| o.label == label) {
             return Err(a.error("label", format!("`{label}` is used twice")));
         }
-        let algo: Algo = a.need("algo")?;
         let spec = if algo.trained() {
-            if a.has("policy") {
+            if policy.is_some() {
                 return Err(a.error("policy", "only for algo = \"td3\""));
             }
-            let runs = match a.table.get("runs") {
+            let runs = match &runs {
                 None => None,
                 Some(v) => Some(pretrained_runs(a, v, algo)?),
             };
-            if runs.is_some() && !a.has("preset") && a.has("steps") {
+            if runs.is_some() && preset.is_none() && steps.is_some() {
                 return Err(a.error(
                     "steps",
                     "not with `runs` alone (the runs are trained already; add `preset` to \
                      train the other seeds)",
                 ));
             }
-            let preset: Option<Preset> = if runs.is_some() {
-                a.get("preset")?
-            } else {
-                Some(a.need("preset")?)
-            };
-            let steps: Option<usize> = a.get("steps")?;
+            if runs.is_none() && preset.is_none() {
+                return Err(a.error("preset", "missing"));
+            }
             if steps == Some(0) {
                 return Err(a.error("steps", "must be at least 1"));
             }
-            let configs = match a.table.get("configs") {
+            let configs = match &configs {
                 None => Vec::new(),
                 Some(_) if preset.is_none() => {
                     return Err(a.error(
@@ -365,7 +420,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 Some(v) => env_configs(a, v, algo)?,
             };
             let estimation = if algo == Algo::D3d {
-                let e: Vec<Estimation> = a.get("estimation")?.unwrap_or_else(|| {
+                let e: Vec<Estimation> = estimation.unwrap_or_else(|| {
                     vec![Estimation::Iterative, Estimation::Direct, Estimation::Hold]
                 });
                 if e.is_empty() {
@@ -376,7 +431,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 }
                 e
             } else {
-                if a.has("estimation") {
+                if estimation.is_some() {
                     return Err(a.error(
                         "estimation",
                         "only for algo = \"d3d\" (the other algorithms hold the last observation)",
@@ -395,20 +450,26 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 configs,
             }
         } else {
-            for key in ["preset", "steps", "estimation", "runs", "configs"] {
-                if a.has(key) {
-                    return Err(
-                        a.error(key, "not for algo = \"td3\" (a frozen policy, not trained)")
-                    );
-                }
+            let given = [
+                ("preset", preset.is_some()),
+                ("steps", steps.is_some()),
+                ("estimation", estimation.is_some()),
+                ("runs", runs.is_some()),
+                ("configs", configs.is_some()),
+            ];
+            if let Some((key, _)) = given.iter().find(|(_, has)| *has) {
+                return Err(a.error(key, "not for algo = \"td3\" (a frozen policy, not trained)"));
             }
+            let Some(policy) = policy else {
+                return Err(a.error("policy", "missing"));
+            };
             AlgoSpec {
                 label,
                 algo,
                 preset: None,
                 steps: None,
                 estimation: vec![Estimation::Hold],
-                policy: Some(a.need("policy")?),
+                policy: Some(policy),
                 runs: None,
                 configs: Vec::new(),
             }
@@ -418,9 +479,11 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
     let trains = algos.iter().any(|a| a.algo.trained());
 
     let mut tasks: Vec<Task> = Vec::new();
-    for t in top.tables("tasks")? {
-        t.allow(&["env", "datasets"])?;
-        let env: String = t.need("env")?;
+    let task_tables = entries("tasks");
+    for (i, raw) in raw.tasks.into_iter().enumerate() {
+        let t = keys_of("tasks", i, task_tables[i]);
+        let t = &t;
+        let env = raw.env;
         if !d3d_mujoco::env_ids().any(|id| id == env) {
             return Err(t.error("env", format!("unknown env `{env}` (see `d3d envs`)")));
         }
@@ -432,7 +495,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
             .spec()
             .clone();
         let mut datasets = Vec::new();
-        match t.table.get("datasets") {
+        match &raw.datasets {
             None if trains => {
                 return Err(t.error("datasets", "missing (an algo trains on the datasets)"))
             }
