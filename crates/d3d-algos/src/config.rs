@@ -43,8 +43,7 @@ pub fn read_config_file<C: RunConfig>(tag: &str, env: &str, path: &Path) -> Resu
             algo.as_str().unwrap_or("?")
         );
     }
-    let cfg: C = toml::Value::Table(table)
-        .try_into()
+    let cfg: C = d3d_nn::run::config_from_table(table)
         .map_err(|e| AlgoError::input(format!("not a {} config: {e}", C::WHAT)))?;
     crate::ensure!(
         cfg.env() == env,

@@ -53,3 +53,56 @@ fn committed_results_round_trip_byte_for_byte() {
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
+
+/// Every run config the repository holds (shipped policies' runs, kept checkpoints, the
+/// sweeps' config files) reads under the strict readers: no key the configs do not know.
+#[test]
+fn committed_configs_read_strictly() {
+    use d3d_algos::{algo_of, Algo};
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let mut checked = 0;
+    for parent in ["policies", "checkpoints"] {
+        for e in std::fs::read_dir(root.join(parent)).expect("ls").flatten() {
+            let dir = e.path();
+            let mut dirs = vec![dir.clone()];
+            dirs.extend(
+                std::fs::read_dir(&dir)
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .map(|e| e.path()),
+            );
+            for d in dirs.into_iter().filter(|d| d.join("config.toml").is_file()) {
+                let algo = algo_of(&d).expect("algo");
+                let ok = match algo {
+                    Algo::D3d => d3d_nn::d3d::read_config(&d)
+                        .map(drop)
+                        .map_err(|e| e.to_string()),
+                    Algo::Dt | Algo::Defog => d3d_nn::dt_train::read_config(&d)
+                        .map(drop)
+                        .map_err(|e| e.to_string()),
+                    Algo::Bc => d3d_nn::bc::read_config(&d)
+                        .map(drop)
+                        .map_err(|e| e.to_string()),
+                    Algo::Td3 => {
+                        let text = std::fs::read_to_string(d.join("config.toml")).expect("read");
+                        d3d_nn::run::parse_config::<d3d_nn::online::OnlineConfig>(&text).map(drop)
+                    }
+                };
+                assert!(ok.is_ok(), "{}: {ok:?}", d.display());
+                checked += 1;
+            }
+        }
+    }
+    for file in [
+        "sweeps/walker2d-d3d-cpu.toml",
+        "sweeps/ablation/walker2d-ema9999.toml",
+    ] {
+        let r = Algo::D3d
+            .get()
+            .check_config_file("Walker2d-v4", &root.join(file));
+        assert!(r.is_ok(), "{file}: {r:?}");
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked}");
+}

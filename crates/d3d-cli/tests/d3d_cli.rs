@@ -149,6 +149,19 @@ fn collect_train_resume_eval() {
         &with_config(&walker, &dir.path().join("run3")),
         "Walker2d-v4",
     );
+    // an unknown key, top-level or nested, is refused with its name
+    for (from, to, key) in [
+        (
+            "horizon = ",
+            "horizon_typo = 16\nhorizon = ",
+            "horizon_typo",
+        ),
+        ("[unet]\n", "[unet]\ndimm = 64\n", "dimm"),
+    ] {
+        let typo = dir.path().join(format!("{key}.toml"));
+        std::fs::write(&typo, cfg_text.replace(from, to)).expect("write");
+        fails(&with_config(&typo, &dir.path().join(key)), key);
+    }
     let broken = dir.path().join("broken.toml");
     std::fs::write(&broken, cfg_text.replace("history = 2", "history = 20")).expect("write");
     fails(

@@ -194,6 +194,7 @@ fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
 
 /// How returns-to-go are computed and scaled.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ReturnConfig {
     /// Discount γ of the return-to-go (DD: 0.99).
     pub discount: f64,

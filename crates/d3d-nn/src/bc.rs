@@ -43,6 +43,7 @@ const OPTIM_FILE: &str = "optim.safetensors";
 
 /// A BC run's settings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BcConfig {
     /// Gymnasium ID of the task.
     pub env: String,
@@ -102,8 +103,8 @@ pub fn read_config(dir: &Path) -> Result<BcConfig, TrainError> {
     let path = dir.join(CONFIG_FILE);
     let text =
         std::fs::read_to_string(&path).map_err(|e| run_err(&path, format!("cannot read ({e})")))?;
-    let cfg: BcConfig =
-        toml::from_str(&text).map_err(|e| run_err(&path, format!("not a BC config ({e})")))?;
+    let cfg: BcConfig = crate::run::parse_config(&text)
+        .map_err(|e| run_err(&path, format!("not a BC config ({e})")))?;
     cfg.validate().map_err(|e| run_err(&path, e))?;
     Ok(cfg)
 }

@@ -41,6 +41,7 @@ use crate::NnError;
 
 /// Everything that defines a D3D run (saved as the run's `config.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct D3dConfig {
     /// Gymnasium ID of the task the model is for.
     pub env: String,
@@ -655,7 +656,7 @@ pub fn read_config(dir: &Path) -> Result<D3dConfig, NnError> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path)
         .map_err(|e| NnError::file(&path, format!("cannot read ({e})")))?;
-    let cfg: D3dConfig = toml::from_str(&text)
+    let cfg: D3dConfig = crate::run::parse_config(&text)
         .map_err(|e| NnError::file(&path, format!("not a D3D config ({e})")))?;
     cfg.validate()?;
     Ok(cfg)

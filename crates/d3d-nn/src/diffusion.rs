@@ -379,7 +379,7 @@ pub enum Prediction {
 
 /// How ε̂ is formed at each step.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Guidance {
     /// One pass on [B] rows, used as it is (a model without return conditioning, or a caller
     /// that bakes its own condition into the closure).
@@ -391,7 +391,7 @@ pub enum Guidance {
 
 /// Low-temperature sampling.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Temperature {
     /// D3D Algorithm 1: x_K ~ N(0, αI), x_{k−1} ~ N(μ, αΣ): noise × √α (Table II: α = 0.5).
     PaperVariance { alpha: f64 },
@@ -412,7 +412,7 @@ impl Temperature {
 
 /// The reverse process.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Sampler {
     /// Ancestral DDPM steps k = top, top−1, ..., 0 (DD `p_sample`), no noise at k = 0.
     Ddpm,
@@ -478,7 +478,7 @@ impl Sampler {
 
 /// How to sample (a value for the run's config file; D3D Table II defaults).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SamplerConfig {
     /// Classifier-free guidance (Table II: ω = 1.2).
     pub guidance: Guidance,
@@ -496,6 +496,7 @@ pub struct SamplerConfig {
 /// Warm-started sampling (DD App. E: 20 warm-started steps of K = 100 lose little): the
 /// previous plan, moved one step along, is noised to index `k0` and denoised from there.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WarmStartConfig {
     /// 0-based diffusion index to noise the previous plan to (< K).
     pub k0: usize,

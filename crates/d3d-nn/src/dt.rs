@@ -50,6 +50,7 @@ pub enum DecayParams {
 /// Everything that defines a DT / DeFog model and its training (saved as `config.toml`).
 /// `Default` is CORL's DT; [`DtConfig::defog`] is DeFog's reference.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DtConfig {
     /// Gymnasium ID of the task the model is for (empty in unit tests that use no env).
     #[serde(default)]
@@ -1107,7 +1108,7 @@ impl DtModel {
         let cfg_path = dir.join(CONFIG_FILE);
         let text = std::fs::read_to_string(&cfg_path)
             .map_err(|e| NnError::file(&cfg_path, format!("cannot read ({e})")))?;
-        let cfg: DtConfig = toml::from_str(&text)
+        let cfg: DtConfig = crate::run::parse_config(&text)
             .map_err(|e| NnError::file(&cfg_path, format!("not a DT config ({e})")))?;
         let meta_path = dir.join(META_FILE);
         let text = std::fs::read_to_string(&meta_path)

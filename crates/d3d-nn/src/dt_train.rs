@@ -42,7 +42,8 @@ pub fn read_config(dir: &Path) -> Result<DtConfig, TrainError> {
     let path = dir.join(CONFIG_FILE);
     let text =
         std::fs::read_to_string(&path).map_err(|e| run_err(&path, format!("cannot read ({e})")))?;
-    toml::from_str(&text).map_err(|e| run_err(&path, format!("not a DT/DeFog config ({e})")))
+    crate::run::parse_config(&text)
+        .map_err(|e| run_err(&path, format!("not a DT/DeFog config ({e})")))
 }
 
 /// Trains DT / DeFog on `ds` into `dir` (continuing its last checkpoint when `resume`; `cfg`

@@ -12,7 +12,7 @@ use crate::NnError;
 
 /// Inverse dynamics hyper-parameters.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct InvDynConfig {
     /// Width of each hidden layer (Table II: 1024; DD's code: 256, its paper text: 512).
     pub hidden: i64,

@@ -42,6 +42,7 @@ pub const ALGO: &str = "td3";
 
 /// Everything that defines an online run (saved as `config.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct OnlineConfig {
     /// Gymnasium ID.
     pub env: String,
@@ -188,7 +189,7 @@ pub fn train_td3<E: Env>(
     let mut replay_since = 0usize;
     let state_json = state_dir.join("state.json");
     if resume && state_json.is_file() {
-        let saved: OnlineConfig = toml::from_str(
+        let saved: OnlineConfig = crate::run::parse_config(
             &std::fs::read_to_string(&config_path).map_err(|e| run_err(&config_path, e))?,
         )
         .map_err(|e| run_err(&config_path, format!("bad config ({e})")))?;
@@ -471,7 +472,7 @@ pub fn check_replay_complete(dir: &Path) -> Result<(), TrainError> {
 /// refilled it, the run has more steps than the buffer holds, or the buffer is missing.
 pub fn export_replay(dir: &Path) -> Result<(Dataset, ReplayExport), TrainError> {
     let config_path = dir.join("config.toml");
-    let config: OnlineConfig = toml::from_str(
+    let config: OnlineConfig = crate::run::parse_config(
         &std::fs::read_to_string(&config_path)
             .map_err(|e| run_err(dir, format!("not a TD3 run folder (config.toml: {e})")))?,
     )

@@ -26,6 +26,29 @@ pub fn tagged_toml(algo: &str, cfg: &impl serde::Serialize) -> Result<String, to
     Ok(format!("{tag}{body}"))
 }
 
+/// A run config from its TOML text: the `algo` key set aside, every other key must be one of
+/// the config's (an unknown key, such as a misspelt one, is an error naming its path).
+pub fn parse_config<C: serde::de::DeserializeOwned>(text: &str) -> Result<C, String> {
+    let table: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+    config_from_table(table)
+}
+
+/// [`parse_config`] of a parsed table.
+pub fn config_from_table<C: serde::de::DeserializeOwned>(
+    mut table: toml::Table,
+) -> Result<C, String> {
+    table.remove(ALGO_KEY);
+    serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+        let path = e.path().to_string();
+        let msg = e.inner().message().to_string();
+        if path == "." {
+            msg
+        } else {
+            format!("key `{path}`: {msg}")
+        }
+    })
+}
+
 /// `state.json`: where a resumed run continues.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ResumeState {
@@ -121,5 +144,31 @@ impl RunFolder {
             &self.state,
             &serde_json::to_string(&st).map_err(|e| run_err(&self.state, e))?,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::d3d::{D3dConfig, Preset};
+
+    #[test]
+    fn configs_keep_the_algo_tag_apart_and_refuse_unknown_keys() {
+        let cfg = Preset::Tiny.config("Hopper-v4");
+        let text = tagged_toml("d3d", &cfg).expect("toml");
+        assert!(text.starts_with("algo = \"d3d\"\n"), "{text}");
+        let back: D3dConfig = parse_config(&text).expect("parse");
+        assert_eq!(back, cfg);
+        let typo = text.replace("horizon = ", "horizon_typo = 16\nhorizon = ");
+        let e = parse_config::<D3dConfig>(&typo).expect_err("typo");
+        assert!(e.contains("unknown field `horizon_typo`"), "{e}");
+        let nested = text.replace("[unet]\n", "[unet]\ndimm = 64\n");
+        let e = parse_config::<D3dConfig>(&nested).expect_err("nested typo");
+        assert!(
+            e.contains("key `unet") && e.contains("unknown field `dimm`"),
+            "{e}"
+        );
+        let bad_kind = text.replace("kind = \"ddim\"", "kind = \"ddim\"\nstepz = 3");
+        assert!(parse_config::<D3dConfig>(&bad_kind).is_err());
     }
 }

@@ -27,7 +27,7 @@ use crate::NnError;
 
 /// TD3 hyper-parameters (sfujim/TD3 defaults; the D3D paper trains its TD3 baseline with them).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Td3Config {
     /// Hidden layer widths of actor and each critic.
     pub hidden: Vec<i64>,

@@ -33,7 +33,7 @@ pub const GROUP_NORM_GROUPS: i64 = 8;
 
 /// U-Net hyper-parameters (DD `config/locomotion_config.py`; D3D Table II).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct UnetConfig {
     /// Base channel width; also the width of the timestep and return embeddings (Table II: 128).
     pub dim: i64,
