@@ -164,7 +164,80 @@ pub fn train(
         a.name(),
         a.tag()
     );
+    check_dataset(req)?;
     a.train(req, progress, warn)
+}
+
+/// `dataset.json` of a run folder: the data it trains on, so a resume on other data is refused.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DatasetRecord {
+    /// The path it was given as.
+    pub path: String,
+    pub transitions: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// FNV-1a over the observations, actions, rewards and episode ends.
+    pub fingerprint: String,
+}
+
+/// The file of [`DatasetRecord`] in a run folder.
+pub const DATASET_FILE: &str = "dataset.json";
+
+impl DatasetRecord {
+    pub fn of(path: &Path, ds: &Dataset) -> Self {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for b in bytes {
+                h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        for x in ds.observations.iter().chain(&ds.actions).chain(&ds.rewards) {
+            eat(&x.to_bits().to_le_bytes());
+        }
+        for (t, o) in ds.terminals.iter().zip(&ds.timeouts) {
+            eat(&[u8::from(*t) | (u8::from(*o) << 1)]);
+        }
+        Self {
+            path: path.display().to_string(),
+            transitions: ds.len(),
+            obs_dim: ds.obs_dim,
+            act_dim: ds.act_dim,
+            fingerprint: format!("{h:016x}"),
+        }
+    }
+}
+
+/// A resumed run must see the data it was trained on: `dataset.json` records it when a run
+/// starts (or, for a run from before the file, when it is first resumed).
+fn check_dataset(req: &TrainRequest) -> Result<()> {
+    let file = req.out.join(DATASET_FILE);
+    let now = DatasetRecord::of(req.dataset_path, req.dataset);
+    let existing_run = req.out.join(d3d_nn::d3d::CONFIG_FILE).is_file();
+    if req.resume && file.is_file() {
+        let text = std::fs::read_to_string(&file)
+            .map_err(|e| AlgoError::input(format!("{}: cannot read: {e}", file.display())))?;
+        let saved: DatasetRecord = serde_json::from_str(&text).map_err(|e| {
+            AlgoError::input(format!("{}: not a dataset record: {e}", file.display()))
+        })?;
+        crate::ensure!(
+            saved.fingerprint == now.fingerprint,
+            "--dataset {}: the run in --out {} was trained on {} ({} transitions), not on this \
+             data ({} transitions); resume with the same dataset, or train into another --out",
+            req.dataset_path.display(),
+            req.out.display(),
+            saved.path,
+            saved.transitions,
+            now.transitions
+        );
+        return Ok(());
+    }
+    if existing_run && !req.resume {
+        // the training refuses it ("already holds a run"): leave the folder as it is
+        return Ok(());
+    }
+    let text = serde_json::to_string_pretty(&now).map_err(AlgoError::input)?;
+    d3d_core::fsx::write_atomic(&file, text.as_bytes())
+        .map_err(|e| AlgoError::input(format!("{}: {e}", file.display())))
 }
 
 /// Refuses a folder that already holds a run of another algorithm than `algo` (`what` names

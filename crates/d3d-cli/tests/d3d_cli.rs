@@ -324,3 +324,93 @@ fn collect_train_resume_eval() {
         "config.toml",
     );
 }
+
+/// One writer per run folder: a second `train` of a folder that another process is training
+/// gets one line naming that process, and the first run goes on untouched.
+#[test]
+fn a_run_folder_has_one_writer() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = random_hopper(dir.path(), 400);
+    let run = dir.path().join("run");
+    let args = |steps: &str| {
+        vec![
+            "train".to_string(),
+            "--algo".into(),
+            "d3d".into(),
+            "--env".into(),
+            "Hopper-v4".into(),
+            "--dataset".into(),
+            s(&data).into(),
+            "--preset".into(),
+            "tiny".into(),
+            "--steps".into(),
+            steps.into(),
+            "--out".into(),
+            s(&run).into(),
+        ]
+    };
+    let mut first = std::process::Command::new(env!("CARGO_BIN_EXE_d3d"))
+        .args(args("1000000"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let lock = run.join(".lock");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&lock).map_or(true, |p| p.trim().is_empty()) {
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "the first run never locked its folder"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let mut second = args("20");
+    second.push("--resume".into());
+    let second: Vec<&str> = second.iter().map(String::as_str).collect();
+    let out = d3d(&second);
+    let _ = first.kill();
+    let _ = first.wait();
+    fails(
+        &out,
+        &format!("in use by another d3d process (pid {})", first.id()),
+    );
+}
+
+/// A resumed run must be given the data it was trained on (`dataset.json` in the run folder).
+#[test]
+fn resume_on_other_data_is_refused() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let a = random_hopper(dir.path(), 300);
+    let b = dir.path().join("other.hdf5");
+    std::fs::copy(&a, &b).expect("copy");
+    let c = dir.path().join("sub");
+    std::fs::create_dir_all(&c).expect("mkdir");
+    let c = random_hopper(&c, 350);
+    let run = dir.path().join("run");
+    let train = |data: &Path, steps: &str, resume: bool| {
+        let mut args = vec![
+            "train",
+            "--algo",
+            "bc",
+            "--env",
+            "Hopper-v4",
+            "--preset",
+            "tiny",
+            "--steps",
+            steps,
+            "--dataset",
+        ];
+        args.extend([s(data), "--out", s(&run)]);
+        if resume {
+            args.push("--resume");
+        }
+        d3d(&args)
+    };
+    ok(&train(&a, "20", false));
+    let record = read_json(&run.join("dataset.json"));
+    assert_eq!(record["transitions"], 300);
+    // the same arrays under another name resume; other arrays do not
+    ok(&train(&b, "40", true));
+    fails(&train(&c, "60", true), "was trained on");
+    assert_eq!(read_json(&run.join("dataset.json")), record);
+}

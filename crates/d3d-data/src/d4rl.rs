@@ -127,35 +127,26 @@ pub fn write_d4rl(path: impl AsRef<Path>, dataset: &Dataset) -> Result<(), DataE
     let name = path
         .file_name()
         .ok_or_else(|| fail(DataErrorKind::Invalid("not a file path".into())))?;
-    let dir = d3d_core::fsx::folder_of(path);
-    // a missing folder is made, as write_atomic does for every other result
-    std::fs::create_dir_all(dir).map_err(|e| {
-        fail(DataErrorKind::Io(format!(
-            "cannot create the folder {}: {e}",
-            dir.display()
-        )))
-    })?;
+    // a symlink is followed, a device or FIFO written through; a missing folder is made
+    let out = d3d_core::fsx::Output::new(path)
+        .map_err(|e| fail(DataErrorKind::Io(format!("cannot write there: {e}"))))?;
     let prefix = format!(".{}.", name.to_string_lossy());
     // the dataset gets the mode of any new file (umask), not a temp file's 0600
-    let tmp = d3d_core::fsx::temp_in(dir, &prefix, ".tmp")
-        .map_err(|e| {
-            fail(DataErrorKind::Io(format!(
-                "cannot create a temporary file in {}: {e}",
-                dir.display()
-            )))
-        })?
-        .into_temp_path();
-    write_file(&tmp, dataset).map_err(|(key, e)| {
+    let tmp = out.temp(&prefix, ".tmp").map_err(|e| {
+        fail(DataErrorKind::Io(format!(
+            "cannot create a temporary file for it: {e}"
+        )))
+    })?;
+    write_file(tmp.path(), dataset).map_err(|(key, e)| {
         fail(DataErrorKind::Hdf5 {
             key,
             message: crate::h5::condense(&e),
         })
     })?;
     // On failure the temporary file is removed when `tmp` drops.
-    tmp.persist(path).map_err(|e| {
+    out.commit(tmp).map_err(|e| {
         fail(DataErrorKind::Io(format!(
-            "cannot rename the written file into place: {}",
-            e.error
+            "cannot move the written file into place: {e}"
         )))
     })?;
     Ok(())

@@ -167,6 +167,8 @@ pub fn train_td3<E: Env>(
 ) -> Result<Vec<CheckpointRecord>, TrainError> {
     let state_dir = dir.join("state");
     std::fs::create_dir_all(&state_dir).map_err(|e| run_err(&state_dir, e))?;
+    // one writer per run folder, for the whole run
+    let _lock = crate::run::lock_run(dir)?;
     let config_path = dir.join("config.toml");
     let metrics = dir.join("metrics.jsonl");
     let ckpts = dir.join("checkpoints.jsonl");

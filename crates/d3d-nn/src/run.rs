@@ -49,6 +49,12 @@ pub fn config_from_table<C: serde::de::DeserializeOwned>(
     })
 }
 
+/// Locks the run folder `dir` for this process: two trainings of one folder would interleave
+/// its metrics and checkpoints.
+pub fn lock_run(dir: &Path) -> Result<d3d_core::fsx::DirLock, TrainError> {
+    d3d_core::fsx::DirLock::acquire(dir).map_err(|e| run_err(dir, e))
+}
+
 /// `state.json`: where a resumed run continues.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ResumeState {
@@ -62,13 +68,18 @@ pub(crate) struct RunFolder {
     pub config: PathBuf,
     metrics: PathBuf,
     state: PathBuf,
+    /// Held while the run trains: a second writer of the folder is refused.
+    _lock: d3d_core::fsx::DirLock,
 }
 
 impl RunFolder {
-    /// The folder `dir` (created if needed), its config file named `config_file`.
+    /// The folder `dir` (created if needed), its config file named `config_file`, locked for
+    /// this process ([`d3d_core::fsx::DirLock`]).
     pub fn create(dir: &Path, config_file: &str) -> Result<Self, TrainError> {
         std::fs::create_dir_all(dir).map_err(|e| run_err(dir, e))?;
+        let lock = lock_run(dir)?;
         Ok(Self {
+            _lock: lock,
             dir: dir.to_path_buf(),
             config: dir.join(config_file),
             metrics: dir.join("metrics.jsonl"),

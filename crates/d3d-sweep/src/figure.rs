@@ -156,15 +156,14 @@ pub fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path) -> Re
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
-    let dir = d3d_core::fsx::folder_of(out);
-    std::fs::create_dir_all(dir).with_context(|| format!("--out {o}"))?;
-    // draw into a temp file beside the target, then rename
-    let tmp = d3d_core::fsx::temp_in(
-        dir,
-        ".tmp",
-        &format!(".{}", ext.clone().unwrap_or_default()),
-    )
-    .with_context(|| format!("--out {o}"))?;
+    if !matches!(ext.as_deref(), Some("png" | "svg")) {
+        bail!("--out {o}: the extension must be .png or .svg");
+    }
+    // drawn into a temp file, then renamed over the target (or copied into a FIFO)
+    let target = d3d_core::fsx::Output::new(out).with_context(|| format!("--out {o}"))?;
+    let tmp = target
+        .temp(".tmp", &format!(".{}", ext.clone().unwrap_or_default()))
+        .with_context(|| format!("--out {o}"))?;
     let size = (960, 640);
     match ext.as_deref() {
         Some("png") => draw(
@@ -182,7 +181,7 @@ pub fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path) -> Re
         _ => bail!("--out {o}: the extension must be .png or .svg"),
     }
     .with_context(|| format!("--out {o}"))?;
-    tmp.persist(out).with_context(|| format!("--out {o}"))?;
+    target.commit(tmp).with_context(|| format!("--out {o}"))?;
     Ok(())
 }
 

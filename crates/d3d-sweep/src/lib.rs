@@ -258,6 +258,9 @@ fn run_cells(sw: &Sweep, cells: &[Cell], runner: &mut dyn CellRunner) -> Result<
             sw.out.display()
         )
     })?;
+    // one sweep per `out`: two would train one cell twice at once
+    let _lock = d3d_core::fsx::DirLock::acquire(&sw.out)
+        .with_context(|| format!("sweep file {}: key `out`: {}", sw.file, sw.out.display()))?;
     let jobs = runner.slots();
     let mut log = EventLog::open(&sw.out.join("sweep.jsonl"))?;
     log.log(
