@@ -337,13 +337,23 @@ pub fn setting_seed(seed: u64, rate: f64, estimation: Estimation) -> u64 {
     h & (i64::MAX as u64)
 }
 
+/// Episodes of a setting that run batched at once (one env each); more run in turn, so memory
+/// does not grow with `--episodes` beyond the report's per-episode lines.
+pub const MAX_BATCH: usize = 256;
+
+/// The most episodes per setting (the report keeps a line per episode).
+pub const MAX_EPISODES: usize = 1_000_000;
+
 /// Runs every setting of `spec` with `agent` and returns the report.
 pub fn evaluate(
     agent: &mut LoadedAgent,
     spec: &EvalSpec,
     progress: &mut dyn EvalProgress,
 ) -> Result<EvalReport> {
-    crate::ensure!(spec.episodes > 0, "--episodes: must be at least 1");
+    crate::ensure!(
+        (1..=MAX_EPISODES).contains(&spec.episodes),
+        "--episodes: must be 1 to {MAX_EPISODES}"
+    );
     let modes = spec.modes(agent);
     crate::ensure!(
         !modes.is_empty(),
@@ -370,11 +380,17 @@ pub fn evaluate(
                 format!("{} {} μ={rate}", env.spec.id, agent.name)
             };
             progress.setting(&what);
-            let mut envs = env.make(model, spec.seed, spec.episodes)?;
             let a = agent
                 .agent
                 .setting(est, setting_seed(spec.seed, rate, est))?;
-            let episodes = run_episodes(&mut envs, a, &seeds, |running| progress.steps(running))?;
+            // at most MAX_BATCH envs exist at once, however many episodes are asked for
+            let mut episodes = Vec::with_capacity(spec.episodes.min(MAX_BATCH));
+            for chunk in seeds.chunks(MAX_BATCH) {
+                let mut envs = env.make(model, spec.seed, chunk.len())?;
+                episodes.extend(run_episodes(&mut envs, &mut *a, chunk, |running| {
+                    progress.steps(running)
+                })?);
+            }
             results.push(SettingResult::new(&env.spec.id, rate, est, episodes));
         }
     }

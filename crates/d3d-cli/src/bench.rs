@@ -68,7 +68,7 @@ fn td3_bench(args: &Td3BenchArgs) -> Result<()> {
     let mut rows = Vec::new();
     for &threads in &args.threads {
         anyhow::ensure!(threads > 0, "--threads: must be at least 1");
-        d3d_nn::set_threads(threads);
+        d3d_nn::set_threads(threads).context("--threads")?;
         let mut td3 = Td3::new(
             cfg.clone(),
             spec.obs_dim,
@@ -329,7 +329,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     use d3d_nn::diffusion::{Sampler, WarmStartConfig};
     use tch::{Kind, Tensor};
     anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
-    d3d_nn::set_threads(args.threads);
+    d3d_nn::set_threads(args.threads).context("--threads")?;
     let dev = d3d_algos::runtime::parse_device(&args.device)?;
     let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
         .context("--env")?

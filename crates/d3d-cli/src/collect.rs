@@ -8,11 +8,9 @@
 //! truncated).
 //!
 //! Same arrays on every x86-64 CPU, not only on one machine: `run` pins MKL's code path
-//! ([`d3d_algos::runtime::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a batched policy
-//! forward that differs in its last bit changes the rollouts from there on (Hopper expert, 1M
-//! transitions, seed 0: 1,017 episodes on the machine of docs/datasets.md's first table, 1,019
-//! on a 2-core AMD EPYC with AVX2 only, 2026-12-17). Its cost here is noise: 100k Hopper expert
-//! transitions on one thread in 19.7 and 22.3 s pinned against 19.6 and 20.6 s.
+//! ([`d3d_algos::runtime::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a
+//! batched policy forward that differs in its last bit changes the rollouts from there on
+//! (docs/notes/mkl-reproducibility.md); the pin costs no measurable time here.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -57,9 +55,7 @@ pub struct CollectArgs {
     use_contact_forces: Option<bool>,
     /// Threads stepping the envs, also libtorch's intra-op threads (0: one per core). Use 1
     /// beside other busy jobs: the envs and the policy synchronise every step, and a thread
-    /// that waits for a descheduled one idles (50k Hopper expert transitions on the 2-core VM
-    /// beside two busy jobs: 27-31 s on 1 thread, 40-44 s on 2). The arrays do not depend
-    /// on it.
+    /// that waits for a descheduled one idles. The arrays do not depend on it.
     #[arg(long, default_value_t = 0)]
     threads: usize,
     /// Output HDF5 file (written atomically).
@@ -197,7 +193,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         0 => crate::cores(),
         n => n,
     };
-    d3d_nn::set_threads(threads);
+    d3d_nn::set_threads(threads).context("--threads")?;
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()

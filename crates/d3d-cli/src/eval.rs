@@ -247,7 +247,7 @@ fn load(args: &EvalArgs, device: tch::Device) -> Result<LoadedAgent> {
 pub fn run(args: &EvalArgs) -> Result<()> {
     runtime::pin_mkl_path();
     anyhow::ensure!(args.episodes > 0, "--episodes: must be at least 1");
-    d3d_nn::set_threads(args.threads);
+    d3d_nn::set_threads(args.threads).context("--threads")?;
     let device = runtime::parse_device(&args.device)?;
     let drops = args
         .drops

@@ -57,7 +57,7 @@ pub struct TrainArgs {
 
 pub fn run(a: &TrainArgs) -> Result<()> {
     let device = d3d_algos::runtime::parse_device(&a.device)?;
-    d3d_nn::set_threads(a.threads);
+    d3d_nn::set_threads(a.threads).context("--threads")?;
     if let Some(s) = a.steps {
         anyhow::ensure!(s > 0, "--steps: must be at least 1");
     }

@@ -80,7 +80,7 @@ fn td3(a: &Td3Args) -> Result<()> {
         "--out",
         "a TD3 run (train-online td3)",
     )?;
-    d3d_nn::set_threads(a.threads);
+    d3d_nn::set_threads(a.threads).context("--threads")?;
     let opts = EnvOptions {
         use_contact_forces: a.use_contact_forces,
     };

@@ -364,3 +364,48 @@ fn a_closed_stdout_ends_quietly() {
         "a write to a closed pipe is not a success"
     );
 }
+
+/// Sizes from flags and files are bounded before anything is allocated: one line, exit 2.
+/// More episodes than run batched at once go in turns (the random agent: short episodes).
+#[test]
+fn sizes_are_bounded_and_many_episodes_run_in_turns() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let env = ["--env", "Hopper-v4", "--drop-rates", "0"];
+    let mut a = vec!["eval"];
+    a.extend(env);
+    a.extend(["--threads", "100000"]);
+    assert_bad_input(&d3d(&a), &["--threads", "1024"]);
+    let mut a = vec!["eval"];
+    a.extend(env);
+    a.extend(["--episodes", "100000000"]);
+    assert_bad_input(&d3d(&a), &["--episodes"]);
+    // a policy file whose hidden widths would take terabytes
+    let meta = serde_json::json!({
+        "env": "Hopper-v4", "obs_dim": 11, "act_dim": 3, "hidden": [1_000_000_000i64, 256],
+        "action_low": [-1.0, -1.0, -1.0], "action_high": [1.0, 1.0, 1.0], "step": 0, "seed": 0,
+        "eval_return": null, "command": "", "use_contact_forces": null,
+    });
+    write(dir.path(), "huge.json", &meta.to_string());
+    let weights = write(dir.path(), "huge.safetensors", "");
+    let mut a = vec!["eval"];
+    a.extend(env);
+    a.extend(["--policy", weights.as_str()]);
+    assert_bad_input(&d3d(&a), &["huge.json", "hidden"]);
+    // 300 episodes: two turns of the batched evaluator, every episode reported once
+    let json = dir.path().join("many.json");
+    let mut a = vec!["eval"];
+    a.extend(env);
+    a.extend(["--episodes", "300", "--json", json.to_str().expect("path")]);
+    let out = d3d(&a);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    let eps = r["results"][0]["episodes"].as_array().expect("episodes");
+    assert_eq!(eps.len(), 300);
+    let seeds: Vec<u64> = eps.iter().filter_map(|e| e["seed"].as_u64()).collect();
+    assert_eq!(seeds, (0..300).collect::<Vec<u64>>());
+}

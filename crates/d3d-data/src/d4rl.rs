@@ -127,7 +127,15 @@ pub fn write_d4rl(path: impl AsRef<Path>, dataset: &Dataset) -> Result<(), DataE
     let name = path
         .file_name()
         .ok_or_else(|| fail(DataErrorKind::Invalid("not a file path".into())))?;
-    // a symlink is followed, a device or FIFO written through; a missing folder is made
+    let dir = d3d_core::fsx::folder_of(path);
+    // a missing folder is made, as write_atomic does for every other result
+    std::fs::create_dir_all(dir).map_err(|e| {
+        fail(DataErrorKind::Io(format!(
+            "cannot create the folder {}: {e}",
+            dir.display()
+        )))
+    })?;
+    // a symlink is followed, a device or FIFO written through
     let out = d3d_core::fsx::Output::new(path)
         .map_err(|e| fail(DataErrorKind::Io(format!("cannot write there: {e}"))))?;
     let prefix = format!(".{}.", name.to_string_lossy());

@@ -85,6 +85,12 @@ impl BcConfig {
 
     pub fn validate(&self) -> Result<(), NnError> {
         let bad = |m: &str| Err(NnError::Invalid(m.to_string()));
+        use crate::limits::{at_most, BATCH, DEPTH, WIDTH};
+        at_most("hidden layers", self.hidden.len(), DEPTH)?;
+        for h in &self.hidden {
+            at_most("hidden", (*h).max(0) as usize, WIDTH)?;
+        }
+        at_most("batch_size", self.batch_size, BATCH)?;
         if self.hidden.is_empty() || self.hidden.iter().any(|h| *h < 1) {
             return bad("hidden must list at least one positive width");
         }

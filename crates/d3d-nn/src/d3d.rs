@@ -79,6 +79,10 @@ pub struct D3dConfig {
     /// steps from a standing pose (docs/notes/d3d-walker2d-diagnosis.md).
     #[serde(default)]
     pub start_share: f64,
+    /// Loss weight of s_{t+1}, the planned state the inverse dynamics acts on, against 1 for
+    /// the other planned states (DD: 1; DiffuserLite: 10; a config without the key is 1).
+    #[serde(default = "one")]
+    pub next_state_weight: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
     pub grad_clip: Option<f64>,
     /// EMA decay of the evaluation copy (DD: 0.995).
@@ -97,6 +101,10 @@ pub struct D3dConfig {
     pub target_return: f64,
     /// Seed of the weights, the data sampling and the diffusion noise of training.
     pub seed: u64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Preset {
@@ -134,6 +142,7 @@ impl Preset {
             lr: 2e-4,
             batch_size: 32,
             start_share: 0.0,
+            next_state_weight: 1.0,
             grad_clip: None,
             ema_decay: 0.995,
             ema_every: 10,
@@ -224,6 +233,12 @@ impl D3dConfig {
                 self.target_return
             ));
         }
+        use crate::limits::{at_most, BATCH, DEPTH, DIFFUSION_STEPS, SEQUENCE, WIDTH};
+        at_most("horizon", self.horizon, SEQUENCE)?;
+        at_most("diffusion_steps", self.diffusion_steps, DIFFUSION_STEPS)?;
+        at_most("batch_size", self.batch_size, BATCH)?;
+        at_most("invdyn.hidden", self.invdyn.hidden.max(0) as usize, WIDTH)?;
+        at_most("invdyn.layers", self.invdyn.layers, DEPTH)?;
         if self.history < 1 {
             return bad("history C must be at least 1".into());
         }
@@ -247,6 +262,12 @@ impl D3dConfig {
                     w.k0, self.diffusion_steps
                 ));
             }
+        }
+        if !(self.next_state_weight.is_finite() && self.next_state_weight > 0.0) {
+            return bad(format!(
+                "next_state_weight {} must be a positive number",
+                self.next_state_weight
+            ));
         }
         if !(0.0..=1.0).contains(&self.start_share) {
             return bad(format!(
@@ -523,7 +544,8 @@ impl D3dModel {
         let c = self.cfg.history as i64;
         let h = self.cfg.horizon as i64;
         let bsz = b.states.size()[0];
-        let inpaint = Inpaint::prefix(&b.states.narrow(1, 0, c), &b.history, h)?;
+        let inpaint = Inpaint::prefix(&b.states.narrow(1, 0, c), &b.history, h)?
+            .with_next_weight(self.cfg.next_state_weight);
         let t = self.schedule.sample_t(bsz);
         let diffusion = {
             let unet = &self.unet;

@@ -620,6 +620,8 @@ pub struct Inpaint {
     values: Tensor,
     /// [B, H, 1] bool.
     mask: Tensor,
+    /// The loss weight of the first free position (s_{t+1} after a prefix; 1: uniform).
+    next_weight: f64,
 }
 
 impl Inpaint {
@@ -633,7 +635,11 @@ impl Inpaint {
             )));
         }
         let mask = mask.to_device(values.device()).ne(0).unsqueeze(-1);
-        Ok(Self { values, mask })
+        Ok(Self {
+            values,
+            mask,
+            next_weight: 1.0,
+        })
     }
 
     /// The first `lengths[b]` states of sequence b fixed to `history[b, ..lengths[b]]`
@@ -684,7 +690,26 @@ impl Inpaint {
 
     /// Loss weights: 0 at conditioned states, 1 elsewhere. -> [B, H, 1] float
     pub fn loss_weight(&self) -> Tensor {
-        self.mask.logical_not().to_kind(Kind::Float)
+        let free = self.mask.logical_not().to_kind(Kind::Float);
+        if self.next_weight == 1.0 {
+            return free;
+        }
+        // the first free position of a prefix mask is its length: s_{t+1}, the state the
+        // inverse dynamics acts on (DiffuserLite weighs it ×10)
+        let h = self.mask.size()[1];
+        let len = self
+            .mask
+            .to_kind(Kind::Int64)
+            .sum_dim_intlist(1, true, Kind::Int64);
+        let pos = Tensor::arange(h, (Kind::Int64, self.mask.device())).view([1, h, 1]);
+        let next = pos.eq_tensor(&len).to_kind(Kind::Float);
+        &free + next * (self.next_weight - 1.0)
+    }
+
+    /// This conditioning with the first free position's loss weighted `w` (the others 1).
+    pub fn with_next_weight(mut self, w: f64) -> Self {
+        self.next_weight = w;
+        self
     }
 
     /// [B, H, 1] bool.

@@ -299,6 +299,14 @@ impl DtConfig {
     /// Checks every value the model cannot be built or trained with (the message names it).
     pub fn validate(&self) -> Result<(), NnError> {
         let bad = |m: String| Err(NnError::Invalid(format!("dt config: {m}")));
+        use crate::limits::{at_most, BATCH, DEPTH, SEQUENCE, WIDTH};
+        at_most("context", self.context, SEQUENCE)?;
+        at_most("hidden", self.hidden, WIDTH)?;
+        at_most("layers", self.layers, DEPTH)?;
+        at_most("heads", self.heads, WIDTH)?;
+        at_most("batch_size", self.batch_size, BATCH)?;
+        at_most("max_timestep", self.max_timestep, 1 << 24)?;
+        at_most("max_span", self.max_span, 1 << 24)?;
         if self.context < 1 || self.layers < 1 || self.heads < 1 || self.hidden < 1 {
             return bad(format!(
                 "context {}, layers {}, heads {} and hidden {} must all be at least 1",

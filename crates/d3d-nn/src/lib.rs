@@ -66,9 +66,46 @@ impl NnError {
     }
 }
 
-/// Sets libtorch's intra-op thread count (reported by every benchmark).
-pub fn set_threads(n: usize) {
-    tch::set_num_threads(n.max(1) as i32);
+/// Ceilings on the sizes a config or policy file may ask for, checked before anything is
+/// allocated: far above every preset (the paper's widths are 1024, its horizons 100), far
+/// below what makes libtorch abort or the machine swap.
+pub mod limits {
+    /// Rows of a training batch.
+    pub const BATCH: usize = 1 << 16;
+    /// Steps of a planned sequence or a transformer context.
+    pub const SEQUENCE: usize = 1 << 12;
+    /// Units of one hidden layer or channels of one U-Net level.
+    pub const WIDTH: usize = 1 << 14;
+    /// Hidden layers of an MLP, levels of a U-Net, transformer blocks.
+    pub const DEPTH: usize = 64;
+    /// Diffusion steps K.
+    pub const DIFFUSION_STEPS: usize = 1 << 14;
+    /// Observation or action dimensions of a policy file.
+    pub const DIMS: usize = 1 << 14;
+
+    /// `Err` naming `what` when `value` is above `max`.
+    pub fn at_most(what: &str, value: usize, max: usize) -> Result<(), crate::NnError> {
+        if value > max {
+            return Err(crate::NnError::Invalid(format!(
+                "{what} = {value} is more than d3d allows ({max})"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The most libtorch intra-op threads a command may ask for.
+pub const MAX_THREADS: usize = 1024;
+
+/// Sets libtorch's intra-op thread count (reported by every benchmark): 1 to [`MAX_THREADS`].
+pub fn set_threads(n: usize) -> Result<(), NnError> {
+    if !(1..=MAX_THREADS).contains(&n) {
+        return Err(NnError::Invalid(format!(
+            "{n} threads: must be 1 to {MAX_THREADS}"
+        )));
+    }
+    tch::set_num_threads(n as i32);
+    Ok(())
 }
 
 /// Network batches with fewer rows than this run on one libtorch thread: below it the

@@ -52,6 +52,28 @@ pub fn read_meta(weights: &Path) -> Result<PolicyMeta, NnError> {
     if meta.action_low.len() != meta.act_dim || meta.action_high.len() != meta.act_dim {
         return Err(NnError::file(&mp, "action bounds do not match act_dim"));
     }
+    // sizes come from a file: bounded before the network is allocated
+    use crate::limits::{at_most, DEPTH, DIMS, WIDTH};
+    let sizes = || -> Result<(), NnError> {
+        at_most("obs_dim", meta.obs_dim, DIMS)?;
+        at_most("act_dim", meta.act_dim, DIMS)?;
+        at_most("hidden layers", meta.hidden.len(), DEPTH)?;
+        for h in &meta.hidden {
+            if *h < 1 {
+                return Err(NnError::Invalid(format!(
+                    "hidden width {h} must be positive"
+                )));
+            }
+            at_most("hidden", *h as usize, WIDTH)?;
+        }
+        if meta.obs_dim < 1 || meta.act_dim < 1 {
+            return Err(NnError::Invalid(
+                "obs_dim and act_dim must be positive".into(),
+            ));
+        }
+        Ok(())
+    };
+    sizes().map_err(|e| NnError::file(&mp, e))?;
     Ok(meta)
 }
 

@@ -182,4 +182,28 @@ mod tests {
         let bad_kind = text.replace("kind = \"ddim\"", "kind = \"ddim\"\nstepz = 3");
         assert!(parse_config::<D3dConfig>(&bad_kind).is_err());
     }
+
+    #[test]
+    fn sizes_above_the_limits_are_refused_by_name() {
+        let cfg = Preset::Tiny.config("Hopper-v4");
+        type Set = fn(&mut D3dConfig);
+        let cases: [(&str, Set); 4] = [
+            ("batch_size", |c| c.batch_size = 1 << 30),
+            ("horizon", |c| c.horizon = 1 << 20),
+            ("unet.dim", |c| c.unet.dim = 1 << 20),
+            ("invdyn.hidden", |c| c.invdyn.hidden = 1 << 40),
+        ];
+        for (what, set) in cases {
+            let mut c = cfg.clone();
+            set(&mut c);
+            let e = c.validate().expect_err(what).to_string();
+            assert!(
+                e.contains(what) && e.contains("more than d3d allows"),
+                "{e}"
+            );
+        }
+        let mut bc = crate::bc::BcConfig::preset(Preset::Tiny, "Hopper-v4");
+        bc.hidden = vec![64, 1 << 30];
+        assert!(bc.validate().is_err());
+    }
 }

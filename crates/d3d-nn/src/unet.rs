@@ -63,6 +63,25 @@ impl UnetConfig {
     /// Checks the values the network cannot be built with.
     pub fn validate(&self) -> Result<(), NnError> {
         let bad = |m: String| Err(NnError::Invalid(format!("unet: {m}")));
+        use crate::limits::{at_most, DEPTH, WIDTH};
+        at_most("unet.dim", self.dim.max(0) as usize, WIDTH)?;
+        at_most("unet.dim_mults levels", self.dim_mults.len(), DEPTH)?;
+        let widest = self
+            .dim_mults
+            .iter()
+            .map(|m| (*m).max(0) as usize)
+            .max()
+            .unwrap_or(1);
+        at_most(
+            "unet.dim × its largest mult",
+            widest.saturating_mul(self.dim.max(0) as usize),
+            WIDTH,
+        )?;
+        at_most(
+            "unet.kernel",
+            self.kernel.max(0) as usize,
+            crate::limits::SEQUENCE,
+        )?;
         if self.dim < 4 || self.dim % GROUP_NORM_GROUPS != 0 {
             return bad(format!(
                 "dim {} must be a positive multiple of {GROUP_NORM_GROUPS} (GroupNorm groups)",

@@ -973,3 +973,19 @@ fn inverse_dynamics_layout_and_loss() {
     };
     assert!(InverseDynamics::new(vs.root(), 11, 3, &bad).is_err());
 }
+
+/// `next_state_weight`: the first free position after each row's history (s_{t+1}) weighs w,
+/// the other free positions 1, the conditioned ones 0.
+#[test]
+fn the_next_state_weight_falls_on_the_first_free_position() {
+    let hist = Tensor::zeros([2, 3, 1], (Kind::Float, Device::Cpu));
+    let lengths = Tensor::from_slice(&[1i64, 3]);
+    let plain = Inpaint::prefix(&hist, &lengths, 5).expect("inpaint");
+    let w: Vec<f32> = Vec::try_from(plain.loss_weight().flatten(0, -1)).expect("vec");
+    assert_eq!(w, [0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0]);
+    let weighted = Inpaint::prefix(&hist, &lengths, 5)
+        .expect("inpaint")
+        .with_next_weight(10.0);
+    let w: Vec<f32> = Vec::try_from(weighted.loss_weight().flatten(0, -1)).expect("vec");
+    assert_eq!(w, [0.0, 10.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 10.0, 1.0]);
+}

@@ -37,7 +37,7 @@ pub struct CostTable {
 }
 
 impl CostTable {
-    /// The table shipped with d3d (`costs.toml`: the development VM's measurements).
+    /// The table shipped with d3d (`costs.toml`).
     pub fn builtin() -> &'static CostTable {
         static TABLE: std::sync::OnceLock<CostTable> = std::sync::OnceLock::new();
         TABLE.get_or_init(|| {

@@ -95,9 +95,8 @@
 //! (/proc/meminfo); otherwise it waits for a running cell to end. A cell that does not fit when
 //! nothing else runs is started anyway, with a warning. The estimate ([`mem_estimate`]) is
 //! 1.25 × (libtorch runtime 170 MiB + 2 × the dataset's size on disk + the (algo, preset)
-//! model's training footprint, [`Cost::model_mib`]); the numbers are peak RSS measured with
-//! `/usr/bin/time -v d3d train ...` (2-core VM): `--preset tiny` on a 0.4 MB dataset 167 MB,
-//! on a 40 MB one 233 MB (the factor 2), d3d `cpu` 248 MB, d3d `paper` 1.74 GB (others: [`cost`]).
+//! model's training footprint, [`crate::costs::Cost::model_mib`]); the numbers are peak RSS
+//! measured with `/usr/bin/time -v d3d train ...` (the cost table says which).
 //!
 //! # `--report`
 //! Writes the results below from the cells done so far and runs nothing (no `sweep.jsonl`
@@ -111,9 +110,9 @@
 //! Σ cell times / jobs (at least the longest cell). A cell's time is (steps left) / steps per
 //! second + (drop rates × estimations × the env's episode limit) × decision ms of a batch of
 //! `episodes` episodes + 1 s per child process (start-up and dataset load), from the table in
-//! [`cost`]: one libtorch thread on the 2-core VM d3d is developed on, each entry with its
-//! source; the entries not measured yet (defog `paper`, dt/defog `tiny`) are placeholders,
-//! marked `*` in the listing. The eval part is an upper bound (episodes that fall end before
+//! the cost table ([`crate::costs`]: one libtorch thread of the machine d3d is developed on,
+//! each row with its source, or the sweep's own `costs`); the rows not measured yet are
+//! placeholders, marked `*` in the listing. The eval part is an upper bound (episodes that fall end before
 //! the limit). Total steps come from the run's config.toml, else from the preset.
 //!
 //! The table is one machine on one day; the cells already run into `out` say how fast this
@@ -392,7 +391,7 @@ pub(crate) fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     }
     println!(
         "{n_done} done, {n_partial} partial, {n_todo} to do; estimated time ≈ {} with {} \
-         (speeds measured on one thread of a 2-core VM, sweep.rs `cost`; evaluation assumes \
+         (the cost table's speeds: costs.toml, or the sweep's `costs`; evaluation assumes \
          full-length episodes, an upper bound)",
         human_secs(est),
         count(jobs, "job")
