@@ -7,7 +7,7 @@ use std::path::Path;
 use d3d_nn::Preset;
 use serde::de::DeserializeOwned;
 
-use crate::registry::ConfigChoice;
+use crate::algorithm::ConfigChoice;
 use crate::{AlgoError, Context, Result};
 
 /// What config resolution needs to know of an algorithm's config type.

@@ -1,9 +1,10 @@
 //! d3d-algos: the algorithms layer of d3d, between the networks (d3d-nn) and the front ends
 //! (the `d3d` binary, the experiment grid, Python).
 //!
-//! - [`registry`] — [`Algo`], the [`Algorithm`] trait every algorithm implements (configs and
-//!   presets, training into a run folder, an agent from a run folder) and [`algo_of`], which
-//!   tells a run folder's algorithm from its `config.toml`.
+//! - [`algorithm`] — [`Algo`] and the [`Algorithm`] trait every algorithm implements (configs
+//!   and presets, training into a run folder, an agent from a run folder).
+//! - [`registry`] — which implementation each [`Algo`] is, training through it, and
+//!   [`algo_of`], which tells a run folder's algorithm from its `config.toml`.
 //! - [`evaluate`](mod@evaluate) — evaluation under the RDMDP frame-drop protocol as one call:
 //!   an [`EvalSpec`] and a [`LoadedAgent`] in, an [`EvalReport`] out.
 //! - [`report`] — [`EvalReport`], the results file every writer and reader shares.
@@ -12,6 +13,7 @@
 //! - [`runtime`] — process settings: MKL's pinned code path, `--device` strings.
 //! - [`algos`] — one file per algorithm, registered in [`registry`].
 
+pub mod algorithm;
 pub mod algos;
 pub mod config;
 pub mod evaluate;

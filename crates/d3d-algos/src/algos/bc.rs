@@ -9,9 +9,9 @@ use d3d_nn::bc::{train_bc, BcConfig};
 use d3d_nn::policy::PolicyMeta;
 use d3d_nn::Preset;
 
+use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
 use crate::evaluate::{LoadOptions, LoadedAgent};
-use crate::registry::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::{Context, Result};
 
 /// The registered BC.

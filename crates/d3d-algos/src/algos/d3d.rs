@@ -14,9 +14,9 @@ use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::diffusion::Prediction;
 use d3d_nn::Preset;
 
+use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
-use crate::registry::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::{Context, Result};
 
 /// The registered D3D.

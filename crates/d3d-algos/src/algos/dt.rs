@@ -12,9 +12,9 @@ use d3d_nn::dt::{DtAgent, DtConfig, DtModel};
 use d3d_nn::dt_train::train_dt;
 use d3d_nn::Preset;
 
+use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
-use crate::registry::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::{Context, Result};
 
 /// DT (`defog: false`) or DeFog (`defog: true`).

@@ -5,8 +5,8 @@
 
 use std::path::Path;
 
+use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::evaluate::{LoadOptions, LoadedAgent};
-use crate::registry::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
 use crate::{AlgoError, Context, Result};
 
 /// The registered TD3.
