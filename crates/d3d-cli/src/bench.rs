@@ -188,6 +188,9 @@ impl Worker {
     }
 }
 
+/// The most envs `bench env` makes at once (each holds a MuJoCo model and data).
+const MAX_BENCH_ENVS: usize = 4096;
+
 fn env_bench(args: &EnvBenchArgs) -> Result<()> {
     anyhow::ensure!(args.steps > 0, "--steps: must be at least 1");
     anyhow::ensure!(
@@ -201,12 +204,20 @@ fn env_bench(args: &EnvBenchArgs) -> Result<()> {
     let mut rows = Vec::new();
     for &mode in &args.mode {
         for &threads in &args.threads {
-            anyhow::ensure!(threads > 0, "--threads: must be at least 1");
+            anyhow::ensure!(
+                (1..=d3d_nn::MAX_THREADS).contains(&threads),
+                "--threads: each must be 1 to {}",
+                d3d_nn::MAX_THREADS
+            );
+            let n = threads.saturating_mul(args.envs_per_thread);
+            anyhow::ensure!(
+                n <= MAX_BENCH_ENVS,
+                "--threads × --envs-per-thread = {n}: at most {MAX_BENCH_ENVS} envs at once"
+            );
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .context("--threads")?;
-            let n = threads * args.envs_per_thread;
             let mut workers = (0..n as u64)
                 .map(|i| {
                     let mut env = d3d_mujoco::make(&args.env, &EnvOptions::default())?;

@@ -99,6 +99,9 @@ fn f32s(x: &[f64]) -> impl Iterator<Item = f32> + '_ {
     x.iter().map(|v| *v as f32)
 }
 
+/// The most envs `collect` steps together (each holds a MuJoCo model and data).
+const MAX_ENVS: usize = 4096;
+
 /// Rolls `policy` (None: uniform random) out until `n` transitions are collected.
 fn collect_one(
     args: &CollectArgs,
@@ -107,7 +110,7 @@ fn collect_one(
     seed: u64,
     bar: &ProgressBar,
 ) -> Result<(Episode, (usize, usize, usize, usize))> {
-    let n_envs = args.envs.max(1);
+    let n_envs = args.envs;
     let mut envs: Vec<Box<dyn MujocoTask>> = (0..n_envs)
         .map(|_| d3d_mujoco::make(&args.env, opts))
         .collect::<Result<_, _>>()
@@ -189,6 +192,10 @@ fn collect_one(
 
 pub fn run(args: &CollectArgs) -> Result<()> {
     d3d_algos::runtime::pin_mkl_path();
+    anyhow::ensure!(
+        (1..=MAX_ENVS).contains(&args.envs),
+        "--envs: must be 1 to {MAX_ENVS}"
+    );
     let threads = match args.threads {
         0 => crate::cores(),
         n => n,

@@ -379,6 +379,34 @@ fn sizes_are_bounded_and_many_episodes_run_in_turns() {
     a.extend(env);
     a.extend(["--episodes", "100000000"]);
     assert_bad_input(&d3d(&a), &["--episodes"]);
+    let out = dir.path().join("x.hdf5");
+    let collect = |envs: &str| {
+        d3d(&[
+            "collect",
+            "--env",
+            "Hopper-v4",
+            "--transitions",
+            "10",
+            "--envs",
+            envs,
+            "--out",
+            out.to_str().expect("path"),
+        ])
+    };
+    assert_bad_input(&collect("0"), &["--envs"]);
+    assert_bad_input(&collect("100000000"), &["--envs"]);
+    let bench = [
+        "bench",
+        "env",
+        "--env",
+        "Hopper-v4",
+        "--threads",
+        "1",
+        "--envs-per-thread",
+    ];
+    let mut a = bench.to_vec();
+    a.push("100000000");
+    assert_bad_input(&d3d(&a), &["--envs-per-thread", "4096"]);
     // a policy file whose hidden widths would take terabytes
     let meta = serde_json::json!({
         "env": "Hopper-v4", "obs_dim": 11, "act_dim": 3, "hidden": [1_000_000_000i64, 256],
