@@ -60,7 +60,7 @@ pub trait EvalAgent {
     fn estimations(&self) -> &[Estimation] {
         &[Estimation::Hold]
     }
-    /// Actions are clamped to these bounds (the env's), where the agent needs told.
+    /// The env's action bounds, for an agent that clamps its actions to them.
     fn set_action_bounds(&mut self, _low: &[f32], _high: &[f32]) {}
     /// The batched agent for one setting: `estimation` (one of [`Self::estimations`]), its
     /// randomness drawn from `seed`, the setting's own.
