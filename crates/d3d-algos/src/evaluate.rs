@@ -325,16 +325,9 @@ impl EvalProgress for () {}
 /// The seed of one setting: a hash of (eval seed, drop rate, estimation), so every setting is
 /// reproducible on its own.
 pub fn setting_seed(seed: u64, rate: f64, estimation: Estimation) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    for b in rate
-        .to_bits()
-        .to_le_bytes()
-        .iter()
-        .chain(estimation.name().as_bytes())
-    {
-        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
-    }
-    h & (i64::MAX as u64)
+    let h = crate::FNV_OFFSET ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let h = crate::fnv1a(h, &rate.to_bits().to_le_bytes());
+    crate::fnv1a(h, estimation.name().as_bytes()) & (i64::MAX as u64)
 }
 
 /// Episodes of a setting that run batched at once (one env each); more run in turn, so memory

@@ -55,6 +55,18 @@ impl AlgoError {
     }
 }
 
+/// FNV-1a's 64-bit offset basis: where [`fnv1a`] starts.
+pub(crate) const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a (64 bit): `h` with `bytes` fed in. The setting seeds and dataset fingerprints hash
+/// with it: stable across platforms and Rust versions, unlike std's hasher.
+pub(crate) fn fnv1a(mut h: u64, bytes: &[u8]) -> u64 {
+    for b in bytes {
+        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
 pub type Result<T, E = AlgoError> = std::result::Result<T, E>;
 
 /// Adds what an error happened to (`context: error`), as anyhow's `with_context` does.

@@ -86,17 +86,12 @@ pub const DATASET_FILE: &str = "dataset.json";
 
 impl DatasetRecord {
     pub fn of(path: &Path, ds: &Dataset) -> Self {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        let mut eat = |bytes: &[u8]| {
-            for b in bytes {
-                h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
-            }
-        };
+        let mut h = crate::FNV_OFFSET;
         for x in ds.observations.iter().chain(&ds.actions).chain(&ds.rewards) {
-            eat(&x.to_bits().to_le_bytes());
+            h = crate::fnv1a(h, &x.to_bits().to_le_bytes());
         }
         for (t, o) in ds.terminals.iter().zip(&ds.timeouts) {
-            eat(&[u8::from(*t) | (u8::from(*o) << 1)]);
+            h = crate::fnv1a(h, &[u8::from(*t) | (u8::from(*o) << 1)]);
         }
         Self {
             path: path.display().to_string(),
@@ -112,8 +107,13 @@ impl DatasetRecord {
 /// starts (or, for a run from before the file, when it is first resumed).
 fn check_dataset(req: &TrainRequest) -> Result<()> {
     let file = req.out.join(DATASET_FILE);
-    let now = DatasetRecord::of(req.dataset_path, req.dataset);
     let existing_run = req.out.join(d3d_nn::d3d::CONFIG_FILE).is_file();
+    if existing_run && !req.resume {
+        // the training refuses it ("already holds a run"): leave the folder as it is
+        return Ok(());
+    }
+    // one pass over the arrays, only where it is compared or recorded
+    let now = DatasetRecord::of(req.dataset_path, req.dataset);
     if req.resume && file.is_file() {
         let text = std::fs::read_to_string(&file)
             .map_err(|e| AlgoError::input(format!("{}: cannot read: {e}", file.display())))?;
@@ -130,10 +130,6 @@ fn check_dataset(req: &TrainRequest) -> Result<()> {
             saved.transitions,
             now.transitions
         );
-        return Ok(());
-    }
-    if existing_run && !req.resume {
-        // the training refuses it ("already holds a run"): leave the folder as it is
         return Ok(());
     }
     let text = serde_json::to_string_pretty(&now).map_err(AlgoError::input)?;

@@ -30,6 +30,12 @@ pub fn mkl_cbwr() -> Option<String> {
         .filter(|v| !v.trim().is_empty())
 }
 
+/// The number of cores this process may use (1 if unknown): the default thread count of
+/// data collection and the default number of a sweep's cells at once.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// Parses a device: `cpu`, `auto` (CUDA when available), `cuda` or `cuda:N`; a CUDA device
 /// this machine does not have is an error here, not a libtorch panic later. Messages name
 /// `--device`, the flag every front end calls it.

@@ -197,7 +197,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         "--envs: must be 1 to {MAX_ENVS}"
     );
     let threads = match args.threads {
-        0 => crate::cores(),
+        0 => d3d_algos::runtime::cores(),
         n => n,
     };
     d3d_nn::set_threads(threads).context("--threads")?;

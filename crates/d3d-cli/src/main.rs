@@ -104,16 +104,10 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("d3d: error: {}", one_line(&e));
+            eprintln!("d3d: error: {}", d3d_sweep::one_line(&e));
             ExitCode::from(2)
         }
     }
-}
-
-/// The number of cores this process may use (1 if unknown): the default of `collect --threads 0`
-/// and of `sweep --jobs`.
-pub(crate) fn cores() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// A clap error's message on one line: its first paragraph (the message and the arguments it
@@ -128,10 +122,4 @@ fn clap_one_line(text: &str) -> String {
         .split_whitespace()
         .collect::<Vec<_>>()
         .join(" ")
-}
-
-/// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.
-fn one_line(e: &anyhow::Error) -> String {
-    let text = format!("{e:#}");
-    text.split_whitespace().collect::<Vec<_>>().join(" ")
 }

@@ -152,7 +152,7 @@ pub(crate) fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
     match a.algo.get().run_has_config(env, &dir, &choice) {
         Ok(false) => Some(match config {
             Some(p) => p.display().to_string(),
-            None => format!("preset `{}`", preset_name(preset)),
+            None => format!("preset `{}`", preset.name()),
         }),
         // an unreadable config.toml is the training's error to report
         Ok(true) | Err(_) => None,

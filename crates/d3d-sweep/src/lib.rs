@@ -176,13 +176,8 @@ pub struct SweepOptions {
     pub jobs: Option<usize>,
 }
 
-/// The number of cores this process may use (1 if unknown): the default of `jobs`.
-pub fn cores() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
-}
-
 /// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.
-pub(crate) fn one_line(e: &anyhow::Error) -> String {
+pub fn one_line(e: &anyhow::Error) -> String {
     let text = format!("{e:#}");
     text.split_whitespace().collect::<Vec<_>>().join(" ")
 }
@@ -204,7 +199,10 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     };
     let sw = parse(&args.config, need)?;
     let cells = cells(&sw);
-    let jobs = args.jobs.or(sw.jobs).unwrap_or_else(cores);
+    let jobs = args
+        .jobs
+        .or(sw.jobs)
+        .unwrap_or_else(d3d_algos::runtime::cores);
     if args.dry_run {
         dry_run(&sw, &cells, jobs);
         return Ok(());

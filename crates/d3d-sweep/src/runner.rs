@@ -119,7 +119,7 @@ pub(crate) fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString>
         (Some(_), true) => {}
         (None, _) => {
             if let Some(p) = a.preset {
-                v.extend(["--preset".into(), preset_name(p).into()]);
+                v.extend(["--preset".into(), p.name().into()]);
             }
         }
     }

@@ -22,15 +22,6 @@ impl SweepAlgo for Algo {
     }
 }
 
-/// The `--preset` value of a model preset.
-pub(crate) fn preset_name(p: Preset) -> &'static str {
-    match p {
-        Preset::Paper => "paper",
-        Preset::Cpu => "cpu",
-        Preset::Tiny => "tiny",
-    }
-}
-
 /// A named offline dataset of a task.
 pub(crate) struct DatasetRef {
     pub(crate) name: String,
