@@ -296,6 +296,10 @@ pub struct D3dBenchArgs {
     /// cpu, cuda, cuda:N or auto (cuda when available).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Also time this D3D config (a `--config` file of `d3d train`, for --env): its train step
+    /// and a decision with its own sampler, under `configs.<file name>`. Repeatable.
+    #[arg(long = "config", value_name = "FILE")]
+    configs: Vec<std::path::PathBuf>,
 }
 
 /// A model of `preset` at the env's dims, with an identity normalizer (timing only).
@@ -306,8 +310,18 @@ fn bench_model(
     act: usize,
     device: tch::Device,
 ) -> Result<d3d_nn::d3d::D3dModel> {
+    config_model(preset.config(env), obs, act, device)
+}
+
+/// A model of `cfg` at the dims `obs`/`act`, with an identity normalizer (timing only).
+fn config_model(
+    cfg: d3d_nn::d3d::D3dConfig,
+    obs: usize,
+    act: usize,
+    device: tch::Device,
+) -> Result<d3d_nn::d3d::D3dModel> {
     use d3d_core::sequence::Normalizer;
-    let cfg = preset.config(env);
+    let env = cfg.env.clone();
     let meta = d3d_nn::d3d::ModelMeta {
         env: env.into(),
         obs_dim: obs,
@@ -334,11 +348,48 @@ fn time_ms(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(start.elapsed().as_secs_f64() * 1e3 / iters as f64)
 }
 
+/// Mean milliseconds of a training step of `model` on a random batch of its config's shapes.
+fn time_train_step(
+    model: &mut d3d_nn::d3d::D3dModel,
+    obs: usize,
+    act: usize,
+    iters: usize,
+) -> Result<f64> {
+    use d3d_nn::d3d::SequenceBatch;
+    use tch::{Kind, Tensor};
+    let cfg = model.cfg.clone();
+    let dev = model.device();
+    let (h, c, b, o) = (
+        cfg.horizon as i64,
+        cfg.history as i64,
+        cfg.batch_size as i64,
+        obs as i64,
+    );
+    let f = (Kind::Float, dev);
+    let batch = SequenceBatch {
+        states: Tensor::randn([b, h, o], f).clamp(-1.0, 1.0),
+        returns: Tensor::rand([b, 1], f),
+        history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, dev)),
+        s: Tensor::randn([b, o], f),
+        s_next: Tensor::randn([b, o], f),
+        a: Tensor::randn([b, act as i64], f),
+        coarse: cfg.coarse.as_ref().map(|k| {
+            (
+                Tensor::randn([b, k.tokens as i64, o], f).clamp(-1.0, 1.0),
+                Tensor::rand([b, 1], f),
+            )
+        }),
+    };
+    time_ms(iters, || {
+        model.train_step(&batch)?;
+        Ok(())
+    })
+}
+
 fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
     use d3d_core::planning::Planner;
-    use d3d_nn::d3d::{DiffusionPlanner, Preset, SequenceBatch};
+    use d3d_nn::d3d::{DiffusionPlanner, Preset};
     use d3d_nn::diffusion::{Sampler, WarmStartConfig};
-    use tch::{Kind, Tensor};
     anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
     d3d_nn::set_threads(args.threads).context("--threads")?;
     let dev = d3d_algos::runtime::parse_device(&args.device)?;
@@ -359,29 +410,12 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
         );
         let cfg = model.cfg.clone();
         horizon.insert(name.into(), cfg.horizon.into());
-        let (h, c, b) = (
-            cfg.horizon as i64,
-            cfg.history as i64,
-            cfg.batch_size as i64,
-        );
-        let f = (Kind::Float, dev);
-        let batch = SequenceBatch {
-            states: Tensor::randn([b, h, obs as i64], f).clamp(-1.0, 1.0),
-            returns: Tensor::rand([b, 1], f),
-            history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, dev)),
-            s: Tensor::randn([b, obs as i64], f),
-            s_next: Tensor::randn([b, obs as i64], f),
-            a: Tensor::randn([b, act as i64], f),
-        };
         let iters = if name == "paper" {
             args.iters.div_ceil(5).max(1)
         } else {
             args.iters
         };
-        let ms = time_ms(iters, || {
-            model.train_step(&batch)?;
-            Ok(())
-        })?;
+        let ms = time_train_step(&mut model, obs, act, iters)?;
         train.insert(name.into(), ms.into());
     }
     // decisions, cpu preset: the full K-step DDPM, DDPM warm-started at k0 = 19 (DD App. E:
@@ -450,6 +484,39 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
             })?;
         }
     }
+    // the given configs: a train step, and a decision (one env, warm hint) with their sampler
+    let mut configs = serde_json::Map::new();
+    for path in &args.configs {
+        let flag = || format!("--config {}", path.display());
+        let cfg: d3d_nn::d3d::D3dConfig =
+            d3d_algos::config::read_config_file("d3d", &args.env, path).with_context(flag)?;
+        let name = path.file_stem().map_or_else(
+            || path.display().to_string(),
+            |s| s.to_string_lossy().into(),
+        );
+        let mut model = config_model(cfg.clone(), obs, act, dev).with_context(flag)?;
+        let (u, i) = model.param_counts();
+        let train_ms = time_train_step(&mut model, obs, act, args.iters)?;
+        let len = cfg.plan_length();
+        let hint = vec![Some(vec![vec![0.1; obs]; len])];
+        let hist = vec![vec![vec![0.1; obs]; cfg.history]];
+        let mut p = DiffusionPlanner::new(model);
+        let decision_ms = time_ms(args.iters, || {
+            p.plan_warm(&hist, &hint)?;
+            p.inverse(&pair)?;
+            Ok(())
+        })?;
+        configs.insert(
+            name,
+            serde_json::json!({
+                "params": { "unet": u, "inverse": i, "total": u + i },
+                "horizon": cfg.horizon,
+                "plan_length": len,
+                "train_step_ms": train_ms,
+                "decision_ms": decision_ms,
+            }),
+        );
+    }
     let body = serde_json::json!({
         "env": args.env,
         "device": format!("{dev:?}").to_lowercase(),
@@ -460,6 +527,7 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
         "decision_ms": decision,
         "batched10_decision_ms": batched10,
         "sequential10_decision_ms": sequential10,
+        "configs": configs,
     });
     if args.json {
         println!("{body}");

@@ -107,14 +107,35 @@ impl Output {
     }
 }
 
-/// A temporary file in `dir` to be renamed over a result: `tempfile`'s are private (0600); this
-/// one gets the mode of any new file (0666 less the umask), which the renamed result keeps.
+/// How the names of d3d's temp files begin, so that those a kill left behind are known as such
+/// ([`remove_stale_temps`]).
+pub const TEMP_PREFIX: &str = ".d3d-tmp";
+
+/// A temporary file in `dir` to be renamed over a result, named [`TEMP_PREFIX`] + `prefix` +
+/// random + `suffix`: `tempfile`'s are private (0600); this one gets the mode of any new file
+/// (0666 less the umask), which the renamed result keeps.
 pub fn temp_in(dir: &Path, prefix: &str, suffix: &str) -> std::io::Result<tempfile::NamedTempFile> {
     let mut builder = tempfile::Builder::new();
-    builder.prefix(prefix).suffix(suffix);
+    let prefix = format!("{TEMP_PREFIX}{prefix}");
+    builder.prefix(&prefix).suffix(suffix);
     #[cfg(unix)]
     builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
     builder.tempfile_in(dir)
+}
+
+/// Removes the temp files (regular files named [`TEMP_PREFIX`]…) in `dir` that a killed writer
+/// left. Only the holder of `dir`'s [`DirLock`] may call it: another writer's temp file is in
+/// use until it is renamed.
+pub fn remove_stale_temps(dir: &Path) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let stale = entry.file_name().to_string_lossy().starts_with(TEMP_PREFIX)
+            && entry.file_type()?.is_file();
+        if stale {
+            std::fs::remove_file(entry.path())?;
+        }
+    }
+    Ok(())
 }
 
 /// The lock file of a folder ([`DirLock`]).

@@ -290,10 +290,16 @@ impl SequenceData {
 
     /// The H states of window `w` as dataset row indices (past the end: the last row).
     pub fn window_rows(&self, w: usize) -> Vec<usize> {
+        self.strided_rows(w, self.horizon, 1)
+    }
+
+    /// Dataset rows of `len` states of window `w`'s episode every `stride` steps from its start
+    /// (a coarse plan's states), past the episode's end its last state.
+    pub fn strided_rows(&self, w: usize, len: usize, stride: usize) -> Vec<usize> {
         let (k, o) = self.windows[w];
         let e = &self.episodes[k];
-        (0..self.horizon)
-            .map(|h| (e.start + o + h).min(e.end - 1))
+        (0..len)
+            .map(|h| (e.start + o + h * stride).min(e.end - 1))
             .collect()
     }
 
@@ -347,6 +353,8 @@ mod tests {
         // windows past the end repeat the last state of their episode
         assert_eq!(s.window_rows(1), vec![1, 2, 2, 2]);
         assert_eq!(s.window_rows(3), vec![3, 4, 4, 4]);
+        assert_eq!(s.strided_rows(0, 3, 2), vec![0, 2, 2]);
+        assert_eq!(s.strided_rows(3, 2, 3), vec![3, 4]);
     }
 
     #[test]

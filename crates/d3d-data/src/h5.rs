@@ -74,6 +74,13 @@ impl<'a> Ctx<'a> {
                 "is a directory, expected an HDF5 file".into(),
             )));
         }
+        // HDF5 reads by seeking: a FIFO would block the open until a writer came, a device
+        // would be read as garbage
+        if !self.path.is_file() {
+            return Err(self.err(DataErrorKind::Invalid(
+                "is not a regular file (a FIFO, socket or device), expected an HDF5 file".into(),
+            )));
+        }
         hdf5::File::open(self.path).map_err(|e| self.err(DataErrorKind::NotHdf5(condense(&e))))
     }
 

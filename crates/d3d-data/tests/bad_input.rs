@@ -96,6 +96,28 @@ fn missing_file() {
     );
 }
 
+/// A FIFO or a device is refused before HDF5 opens it (a FIFO would block the open until a
+/// writer came).
+#[cfg(unix)]
+#[test]
+fn fifos_and_devices_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("data.hdf5");
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    for path in [fifo.as_path(), std::path::Path::new("/dev/zero")] {
+        let e = all_readers_fail(path);
+        assert!(
+            e.to_string().contains("not a regular file"),
+            "{}: {e}",
+            path.display()
+        );
+    }
+}
+
 #[test]
 fn truncated_garbage_and_empty_files() {
     let dir = tempfile::tempdir().unwrap();

@@ -189,10 +189,11 @@ impl BcModel {
 
     /// The saved policy and optimizer of `dir`.
     fn load(cfg: &BcConfig, dir: &Path, device: Device) -> Result<Self, NnError> {
-        let weights = dir.join(POLICY_FILE);
+        let weights = checkpoint::file(dir, POLICY_FILE);
         let mut m = Self::new(cfg, read_meta(&weights)?, device);
         checkpoint::load(&weights, &mut [("actor", &mut m.vs)])?;
-        m.opt.load(&dir.join(OPTIM_FILE), m.meta.step)?;
+        m.opt
+            .load(&checkpoint::file(dir, OPTIM_FILE), m.meta.step)?;
         Ok(m)
     }
 }
@@ -288,8 +289,7 @@ pub fn train_bc(
             t_log = Instant::now();
         }
         if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
-            model.save(dir)?;
-            run.checkpoint(step, &rng)?;
+            run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
         on_progress(&BcProgress {
             step,

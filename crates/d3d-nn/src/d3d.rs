@@ -101,10 +101,35 @@ pub struct D3dConfig {
     pub target_return: f64,
     /// Seed of the weights, the data sampling and the diffusion noise of training.
     pub seed: u64,
+    /// A coarse plan over a longer horizon that sets the end point of the plan above
+    /// (DiffuserLite's coarse-to-fine planning, two levels); absent: one level, as DD.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coarse: Option<CoarseConfig>,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+/// The coarse level of a two-level planner (DiffuserLite's plan refinement, one coarse level).
+///
+/// A second U-Net plans `tokens` states `stride` steps apart from the current state, conditioned
+/// on it and on R(τ), so (tokens − 1)·stride steps ahead. The fine model plans the first stride
+/// steps between the current state and the coarse plan's second state, which it inpaints as its
+/// end point beside the history: it needs H ≥ C + stride, and learns to reach a given state, a
+/// short task, while the coarse model carries the long-horizon return. Both train together on
+/// L = ½ (fine + coarse diffusion + inverse dynamics); the coarse windows are drawn apart from
+/// the fine ones. The plan the agent sees is the history, the fine states to the end point,
+/// then the coarse states linearly interpolated (so direct estimation reads far ahead).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoarseConfig {
+    /// Steps between two coarse states (DiffuserLite: 32 and 8 for its two upper levels).
+    pub stride: usize,
+    /// States in a coarse plan, the current one included (DiffuserLite: 5).
+    pub tokens: usize,
+    /// The coarse noise model (its horizon is `tokens`).
+    pub unet: UnetConfig,
 }
 
 impl Preset {
@@ -152,6 +177,7 @@ impl Preset {
             log_every: 1000,
             target_return: 0.9,
             seed: 0,
+            coarse: None,
         };
         match self {
             Preset::Paper => {
@@ -295,7 +321,43 @@ impl D3dConfig {
         if self.invdyn.layers < 1 || self.invdyn.hidden < 1 {
             return bad("inverse dynamics layers and hidden must be positive".into());
         }
+        if let Some(k) = &self.coarse {
+            at_most("coarse.tokens", k.tokens, SEQUENCE)?;
+            at_most("coarse.stride", k.stride, SEQUENCE)?;
+            if k.stride < 2 || k.tokens < 2 {
+                return bad(format!(
+                    "coarse.stride {} and coarse.tokens {} must be at least 2",
+                    k.stride, k.tokens
+                ));
+            }
+            if self.horizon < self.history + k.stride {
+                return bad(format!(
+                    "with a coarse level the horizon H = {} must be at least C + coarse.stride \
+                     = {} (the fine plan reaches the coarse plan's next state)",
+                    self.horizon,
+                    self.history + k.stride
+                ));
+            }
+            at_most("the coarse plan's span", k.tokens * k.stride, SEQUENCE)?;
+            k.unet
+                .validate()
+                .map_err(|e| NnError::Invalid(format!("coarse.{e}")))?;
+            k.unet
+                .check_horizon(k.tokens as i64)
+                .map_err(|e| NnError::Invalid(format!("coarse.{e} (coarse.tokens)")))?;
+            if self.sampler.guidance != Guidance::Plain && !k.unet.returns_condition {
+                return bad("classifier-free guidance needs coarse.unet.returns_condition".into());
+            }
+        }
         Ok(())
+    }
+
+    /// Length of the plans the agent sees: H, or with a coarse level C + (tokens − 1)·stride.
+    pub fn plan_length(&self) -> usize {
+        match &self.coarse {
+            Some(k) => self.history + (k.tokens - 1) * k.stride,
+            None => self.horizon,
+        }
     }
 }
 
@@ -327,6 +389,8 @@ pub struct SequenceBatch {
     pub s: Tensor,
     pub s_next: Tensor,
     pub a: Tensor,
+    /// With a coarse level: its windows [B, tokens, obs] (normalized) and their R(τ) [B, 1].
+    pub coarse: Option<(Tensor, Tensor)>,
 }
 
 /// A dataset ready for training: windows, normalized states on the device, transition pairs.
@@ -342,6 +406,8 @@ pub struct TrainData {
     /// from them.
     starts: Vec<usize>,
     start_share: f64,
+    /// (stride, tokens) of the coarse level.
+    coarse: Option<(usize, usize)>,
 }
 
 impl TrainData {
@@ -390,7 +456,17 @@ impl TrainData {
             pairs,
             starts,
             start_share: cfg.start_share,
+            coarse: cfg.coarse.as_ref().map(|k| (k.stride, k.tokens)),
         })
+    }
+
+    /// A window index: with `start_share`, with that probability one of the episode starts.
+    fn draw_window(&self, rng: &mut ChaCha8Rng) -> usize {
+        if self.start_share > 0.0 && !self.starts.is_empty() && rng.random_bool(self.start_share) {
+            self.starts[rng.random_range(0..self.starts.len())]
+        } else {
+            rng.random_range(0..self.seq.windows.len())
+        }
     }
 
     /// `batch` windows (uniform over all window starts; with the config's `start_share`, each
@@ -404,14 +480,7 @@ impl TrainData {
         let mut returns = Vec::with_capacity(batch);
         let mut lengths = Vec::with_capacity(batch);
         for _ in 0..batch {
-            let w = if self.start_share > 0.0
-                && !self.starts.is_empty()
-                && rng.random_bool(self.start_share)
-            {
-                self.starts[rng.random_range(0..self.starts.len())]
-            } else {
-                rng.random_range(0..self.seq.windows.len())
-            };
+            let w = self.draw_window(rng);
             rows.extend(self.seq.window_rows(w).into_iter().map(|r| r as i64));
             returns.push(self.seq.window_return(w) as f32);
             lengths.push(rng.random_range(1..=history) as i64);
@@ -421,9 +490,32 @@ impl TrainData {
             .collect();
         let b = batch as i64;
         let obs_dim = self.obs.size()[1];
+        // drawn after everything else, so a one-level run's stream is unchanged
+        let coarse = self.coarse.map(|(stride, tokens)| {
+            let mut rows = Vec::with_capacity(batch * tokens);
+            let mut returns = Vec::with_capacity(batch);
+            for _ in 0..batch {
+                let w = self.draw_window(rng);
+                rows.extend(
+                    self.seq
+                        .strided_rows(w, tokens, stride)
+                        .into_iter()
+                        .map(|r| r as i64),
+                );
+                returns.push(self.seq.window_return(w) as f32);
+            }
+            let idx = Tensor::from_slice(&rows).to_device(dev);
+            (
+                self.obs
+                    .index_select(0, &idx)
+                    .reshape([b, tokens as i64, obs_dim]),
+                Tensor::from_slice(&returns).reshape([b, 1]).to_device(dev),
+            )
+        });
         let idx = Tensor::from_slice(&rows).to_device(dev);
         let pidx = Tensor::from_slice(&pair_rows).to_device(dev);
         SequenceBatch {
+            coarse,
             states: self.obs.index_select(0, &idx).reshape([b, h, obs_dim]),
             returns: Tensor::from_slice(&returns).reshape([b, 1]).to_device(dev),
             history: Tensor::from_slice(&lengths).to_device(dev),
@@ -439,6 +531,8 @@ impl TrainData {
 pub struct Losses {
     pub diffusion: f64,
     pub inverse: f64,
+    /// The coarse level's diffusion loss (0 without one).
+    pub coarse: f64,
 }
 
 /// The D3D networks with their EMA copy, optimizer, schedule, normalizer and return scale.
@@ -451,6 +545,8 @@ pub struct D3dModel {
     ema_vs: VarStore,
     ema_unet: TemporalUnet,
     ema_inv: InverseDynamics,
+    /// The coarse level's U-Net and its EMA copy.
+    coarse: Option<(TemporalUnet, TemporalUnet)>,
     opt: Adam,
     schedule: BetaSchedule,
 }
@@ -482,6 +578,14 @@ impl D3dModel {
         let mut ema_vs = VarStore::new(device);
         let ema_unet = TemporalUnet::new(&(ema_vs.root() / "unet"), obs, &cfg.unet)?;
         let ema_inv = InverseDynamics::new(ema_vs.root() / "inv", obs, act, &cfg.invdyn)?;
+        // built after the fine networks, so a one-level model's weights are unchanged
+        let coarse = match &cfg.coarse {
+            Some(k) => Some((
+                TemporalUnet::new(&(vs.root() / "coarse"), obs, &k.unet)?,
+                TemporalUnet::new(&(ema_vs.root() / "coarse"), obs, &k.unet)?,
+            )),
+            None => None,
+        };
         ema_vs.freeze();
         soft_update(&mut ema_vs, &vs, 1.0);
         let opt = Adam::new(&vs, |_, _| false);
@@ -495,18 +599,19 @@ impl D3dModel {
             ema_vs,
             ema_unet,
             ema_inv,
+            coarse,
             opt,
             schedule,
         })
     }
 
-    /// Trainable parameters: (U-Net, inverse dynamics).
+    /// Trainable parameters: (U-Nets, inverse dynamics).
     pub fn param_counts(&self) -> (usize, usize) {
         let mut unet = 0;
         let mut inv = 0;
         for (name, t) in self.vs.variables() {
             let n = t.numel();
-            if name.starts_with("unet.") {
+            if name.starts_with("unet.") || name.starts_with("coarse.") {
                 unet += n;
             } else {
                 inv += n;
@@ -546,6 +651,23 @@ impl D3dModel {
         let bsz = b.states.size()[0];
         let inpaint = Inpaint::prefix(&b.states.narrow(1, 0, c), &b.history, h)?
             .with_next_weight(self.cfg.next_state_weight);
+        let inpaint = match &self.cfg.coarse {
+            // the fine plan's end point: the state `stride` steps after the current one
+            Some(k) => {
+                let pos = &b.history - 1 + k.stride as i64;
+                let obs = b.states.size()[2];
+                let goal = b
+                    .states
+                    .gather(
+                        1,
+                        &pos.view([bsz, 1, 1]).expand([bsz, 1, obs], false),
+                        false,
+                    )
+                    .squeeze_dim(1);
+                inpaint.with_goal(&goal, &pos)?
+            }
+            None => inpaint,
+        };
         let t = self.schedule.sample_t(bsz);
         let diffusion = {
             let unet = &self.unet;
@@ -554,8 +676,29 @@ impl D3dModel {
             self.schedule
                 .p_losses(&model, self.cfg.prediction, &b.states, &t, Some(&inpaint))
         };
+        let coarse = match (&self.coarse, &b.coarse) {
+            (Some((unet, _)), Some((states, r))) => {
+                let n = states.size()[0];
+                let first = Inpaint::first_state(&states.select(1, 0), states.size()[1])?;
+                let t = self.schedule.sample_t(n);
+                let model = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(r), false, true);
+                Some(
+                    self.schedule
+                        .p_losses(&model, self.cfg.prediction, states, &t, Some(&first)),
+                )
+            }
+            (None, None) => None,
+            _ => {
+                return Err(NnError::Invalid(
+                    "a coarse batch for a one-level model, or none for a two-level one".into(),
+                ))
+            }
+        };
         let inverse = self.inv.loss(&b.s, &b.s_next, &b.a);
-        let loss = (&diffusion + &inverse) * 0.5;
+        let loss = match &coarse {
+            Some(c) => (&diffusion + c + &inverse) * 0.5,
+            None => (&diffusion + &inverse) * 0.5,
+        };
         self.opt.zero_grad();
         loss.backward();
         self.opt.step(self.cfg.lr, 0.0, self.cfg.grad_clip);
@@ -571,8 +714,12 @@ impl D3dModel {
         let losses = Losses {
             diffusion: diffusion.double_value(&[]),
             inverse: inverse.double_value(&[]),
+            coarse: coarse.map_or(0.0, |c| c.double_value(&[])),
         };
-        if !losses.diffusion.is_finite() || !losses.inverse.is_finite() {
+        if !losses.diffusion.is_finite()
+            || !losses.inverse.is_finite()
+            || !losses.coarse.is_finite()
+        {
             return Err(NnError::Invalid(format!(
                 "training diverged at step {}: loss {losses:?}",
                 self.meta.step
@@ -583,10 +730,11 @@ impl D3dModel {
 
     /// Draws plans in the normalized space with the EMA networks, conditioned on `returns`.
     /// history: [N, C, obs] normalized (rows past each length ignored), lengths: [N] int64 in
-    /// 1..=C, returns: [N, 1] -> [N, H, obs]. `seed` seeds libtorch's generator first. With
-    /// `warm` ([N, H, obs] normalized: the previous plans moved to these positions) and the
-    /// config's `sampler.warm_start`, sampling starts from `warm` noised to its k0; without
-    /// either, from noise.
+    /// 1..=C, returns: [N, 1] -> [N, L, obs] with L the config's [`D3dConfig::plan_length`].
+    /// `seed` seeds libtorch's generator first. With `warm` ([N, L, obs] normalized: the
+    /// previous plans moved to these positions) and the config's `sampler.warm_start`, sampling
+    /// starts from `warm` noised to its k0; without either, from noise. With a coarse level the
+    /// coarse plan is drawn first and sets the fine plan's end point (see [`CoarseConfig`]).
     pub fn sample_normalized(
         &self,
         history: &Tensor,
@@ -599,6 +747,78 @@ impl D3dModel {
         let h = self.cfg.horizon as i64;
         let obs = self.meta.obs_dim as i64;
         let inpaint = Inpaint::prefix(history, lengths, h)?;
+        let (Some(k), Some((_, coarse_unet))) = (&self.cfg.coarse, &self.coarse) else {
+            return self.sample_level(&self.ema_unet, &inpaint, [n, h, obs], returns, warm, seed);
+        };
+        let dev = history.device();
+        let (stride, tokens) = (k.stride as i64, k.tokens as i64);
+        let len = self.cfg.plan_length() as i64;
+        let lengths = lengths.to_device(dev).to_kind(Kind::Int64);
+        let cur = &lengths - 1;
+        let at = |x: &Tensor, pos: &Tensor| {
+            let m = pos.size()[1];
+            x.gather(1, &pos.unsqueeze(-1).expand([n, m, obs], false), false)
+        };
+        if let Some(w) = warm {
+            if w.size() != [n, len, obs] {
+                return Err(NnError::Invalid(format!(
+                    "warm plans of shape {:?}, expected [{n}, {len}, {obs}]",
+                    w.size()
+                )));
+            }
+        }
+        // the coarse level, from the current state: tokens at cur, cur + stride, ...
+        let steps = Tensor::arange(tokens, (Kind::Int64, dev)).unsqueeze(0) * stride;
+        let coarse_pos = (cur.unsqueeze(1) + steps).clamp_max(len - 1);
+        let current = at(history, &cur.unsqueeze(1)).squeeze_dim(1);
+        let first = Inpaint::first_state(&current, tokens)?;
+        let coarse_warm = warm.map(|w| at(w, &coarse_pos));
+        let coarse = self.sample_level(
+            coarse_unet,
+            &first,
+            [n, tokens, obs],
+            returns,
+            coarse_warm.as_ref(),
+            seed,
+        )?;
+        // the fine level, from the history to the coarse plan's next state
+        let goal_pos = &cur + stride;
+        let inpaint = inpaint.with_goal(&coarse.select(1, 1), &goal_pos)?;
+        let fine_warm = warm.map(|w| w.narrow(1, 0, h));
+        let fine = self.sample_level(
+            &self.ema_unet,
+            &inpaint,
+            [n, h, obs],
+            returns,
+            fine_warm.as_ref(),
+            None,
+        )?;
+        // the plan: the fine states up to the end point, then the coarse plan interpolated
+        let pos = Tensor::arange(len, (Kind::Float, dev)).unsqueeze(0);
+        let rel = ((&pos - cur.unsqueeze(1).to_kind(Kind::Float)) / stride as f64)
+            .clamp(0.0, (tokens - 1) as f64);
+        let i0 = rel.floor().clamp_max((tokens - 2) as f64);
+        let frac = (&rel - &i0).unsqueeze(-1);
+        let i0 = i0.to_kind(Kind::Int64);
+        let interp = at(&coarse, &i0) * (1.0 - &frac) + at(&coarse, &(&i0 + 1)) * &frac;
+        let fine_pos = Tensor::arange(len, (Kind::Int64, dev))
+            .unsqueeze(0)
+            .clamp_max(h - 1)
+            .expand([n, len], false);
+        let use_fine = pos.le_tensor(&goal_pos.unsqueeze(1).to_kind(Kind::Float));
+        Ok(at(&fine, &fine_pos).where_self(&use_fine.unsqueeze(-1), &interp))
+    }
+
+    /// One level's sampling with `unet` (EMA) under `inpaint`, guided as the config says.
+    fn sample_level(
+        &self,
+        unet: &TemporalUnet,
+        inpaint: &Inpaint,
+        shape: [i64; 3],
+        returns: &Tensor,
+        warm: Option<&Tensor>,
+        seed: Option<i64>,
+    ) -> Result<Tensor, NnError> {
         let mut sampler = self.cfg.sampler.clone();
         let warm_start = match (warm, self.cfg.sampler.warm_start) {
             (Some(plan), Some(w)) => {
@@ -608,19 +828,18 @@ impl D3dModel {
             _ => None,
         };
         let opts = SampleOpts {
-            inpaint: Some(&inpaint),
+            inpaint: Some(inpaint),
             warm_start,
             seed,
             prediction: self.cfg.prediction,
-            ..SampleOpts::new([n, h, obs])
+            ..SampleOpts::new(shape)
         };
         tch::no_grad(|| match sampler.guidance {
             Guidance::Cfg { .. } => {
-                let eps = self.ema_unet.guided_eps(returns);
+                let eps = unet.guided_eps(returns);
                 self.schedule.sample(&eps, &sampler, &opts)
             }
             Guidance::Plain => {
-                let unet = &self.ema_unet;
                 let eps = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(returns), false, false);
                 self.schedule.sample(&eps, &sampler, &opts)
             }
@@ -638,7 +857,8 @@ impl D3dModel {
     }
 
     /// Writes `model.safetensors` (weights `model.*`, EMA `ema.*`), `optim.safetensors` (Adam
-    /// moments) and `model.json` (meta) into `dir`, each atomically.
+    /// moments) and `model.json` (meta) into `dir`, each atomically (a training run commits
+    /// them together with its resume state: [`checkpoint::commit`]).
     pub fn save(&self, dir: &Path) -> Result<(), NnError> {
         checkpoint::save(
             &dir.join(MODEL_FILE),
@@ -655,7 +875,7 @@ impl D3dModel {
     /// `model.safetensors` (and the optimizer moments when `with_optimizer`).
     pub fn load(dir: &Path, device: Device, with_optimizer: bool) -> Result<Self, NnError> {
         let cfg = read_config(dir)?;
-        let meta_path = dir.join(META_FILE);
+        let meta_path = checkpoint::file(dir, META_FILE);
         let text = std::fs::read_to_string(&meta_path)
             .map_err(|e| NnError::file(&meta_path, format!("cannot read ({e})")))?;
         let meta: ModelMeta = serde_json::from_str(&text)
@@ -663,11 +883,11 @@ impl D3dModel {
         let step = meta.step;
         let mut m = Self::new(&cfg, meta, device)?;
         checkpoint::load(
-            &dir.join(MODEL_FILE),
+            &checkpoint::file(dir, MODEL_FILE),
             &mut [("model", &mut m.vs), ("ema", &mut m.ema_vs)],
         )?;
         if with_optimizer {
-            m.opt.load(&dir.join(OPTIM_FILE), step)?;
+            m.opt.load(&checkpoint::file(dir, OPTIM_FILE), step)?;
         }
         Ok(m)
     }
@@ -744,7 +964,7 @@ impl DiffusionPlanner {
 
 impl Planner for DiffusionPlanner {
     fn horizon(&self) -> usize {
-        self.model.cfg.horizon
+        self.model.cfg.plan_length()
     }
 
     fn history(&self) -> usize {

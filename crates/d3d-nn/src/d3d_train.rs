@@ -89,6 +89,7 @@ pub fn train_d3d(
         let l = model.train_step(&batch)?;
         sum.diffusion += l.diffusion;
         sum.inverse += l.inverse;
+        sum.coarse += l.coarse;
         n_sum += 1;
         let step = model.step();
         let last = step == cfg.train_steps;
@@ -97,19 +98,22 @@ pub fn train_d3d(
         if step.is_multiple_of(cfg.log_every.max(1)) || last {
             let dt = t_log.elapsed().as_secs_f64();
             progress.it_per_sec = n_sum as f64 / dt.max(1e-9);
-            run.log(&serde_json::json!({
+            let mut line = serde_json::json!({
                     "step": step,
                     "loss/diffusion": sum.diffusion / n_sum as f64,
                     "loss/inverse": sum.inverse / n_sum as f64,
                     "time/it_per_sec": progress.it_per_sec,
-            }))?;
+            });
+            if cfg.coarse.is_some() {
+                line["loss/coarse"] = (sum.coarse / n_sum as f64).into();
+            }
+            run.log(&line)?;
             sum = Losses::default();
             n_sum = 0;
             t_log = Instant::now();
         }
         if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
-            model.save(dir)?;
-            run.checkpoint(step, &rng)?;
+            run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
         on_progress(&progress);
     }

@@ -694,16 +694,47 @@ impl Inpaint {
         if self.next_weight == 1.0 {
             return free;
         }
-        // the first free position of a prefix mask is its length: s_{t+1}, the state the
-        // inverse dynamics acts on (DiffuserLite weighs it ×10)
+        // the first free position after a prefix is s_{t+1}, the state the inverse dynamics
+        // acts on (DiffuserLite weighs it ×10); a goal further on leaves it where it is
         let h = self.mask.size()[1];
-        let len = self
-            .mask
-            .to_kind(Kind::Int64)
-            .sum_dim_intlist(1, true, Kind::Int64);
+        let first = self.mask.logical_not().to_kind(Kind::Int64).argmax(1, true);
         let pos = Tensor::arange(h, (Kind::Int64, self.mask.device())).view([1, h, 1]);
-        let next = pos.eq_tensor(&len).to_kind(Kind::Float);
+        let next = pos.eq_tensor(&first).to_kind(Kind::Float) * &free;
         &free + next * (self.next_weight - 1.0)
+    }
+
+    /// This conditioning with state `goal[b]` also fixed at position `pos[b]` of sequence b
+    /// (the end point a coarser plan sets for a finer one).
+    /// goal: [B, obs], pos: [B] int64 in [0, H).
+    pub fn with_goal(mut self, goal: &Tensor, pos: &Tensor) -> Result<Self, NnError> {
+        let [b, h, obs] = self.values.size()[..] else {
+            return Err(NnError::Invalid(
+                "inpaint: values must be [B, H, obs]".into(),
+            ));
+        };
+        if goal.size() != [b, obs] || pos.size() != [b] {
+            return Err(NnError::Invalid(format!(
+                "inpaint: goal {:?} must be [{b}, {obs}] and positions {:?} [{b}]",
+                goal.size(),
+                pos.size()
+            )));
+        }
+        let dev = self.values.device();
+        let pos = pos.to_device(dev).to_kind(Kind::Int64);
+        if b > 0 && (pos.min().int64_value(&[]) < 0 || pos.max().int64_value(&[]) >= h) {
+            return Err(NnError::Invalid(format!(
+                "inpaint: goal positions must lie in [0, {h})"
+            )));
+        }
+        let index = pos.view([b, 1, 1]).expand([b, 1, obs], false);
+        let goal = goal.to_device(dev).to_kind(self.values.kind()).unsqueeze(1);
+        self.values = self.values.scatter(1, &index, &goal);
+        let at = Tensor::arange(h, (Kind::Int64, dev))
+            .unsqueeze(0)
+            .eq_tensor(&pos.unsqueeze(1))
+            .unsqueeze(-1);
+        self.mask = self.mask.logical_or(&at);
+        Ok(self)
     }
 
     /// This conditioning with the first free position's loss weighted `w` (the others 1).

@@ -1118,18 +1118,19 @@ impl DtModel {
             .map_err(|e| NnError::file(&cfg_path, format!("cannot read ({e})")))?;
         let cfg: DtConfig = crate::run::parse_config(&text)
             .map_err(|e| NnError::file(&cfg_path, format!("not a DT config ({e})")))?;
-        let meta_path = dir.join(META_FILE);
+        let meta_path = checkpoint::file(dir, META_FILE);
         let text = std::fs::read_to_string(&meta_path)
             .map_err(|e| NnError::file(&meta_path, format!("cannot read ({e})")))?;
         let saved: SavedMeta = serde_json::from_str(&text)
             .map_err(|e| NnError::file(&meta_path, format!("bad model metadata ({e})")))?;
         let mut m = Self::new(&cfg, saved.meta, device)?;
         checkpoint::load(
-            &dir.join(MODEL_FILE),
+            &checkpoint::file(dir, MODEL_FILE),
             &mut [("model", m.net.var_store_mut())],
         )?;
         if with_optimizer {
-            m.opt.load(&dir.join(OPTIM_FILE), saved.opt_step)?;
+            m.opt
+                .load(&checkpoint::file(dir, OPTIM_FILE), saved.opt_step)?;
             m.opt_step = saved.opt_step;
         }
         Ok(m)

@@ -146,8 +146,7 @@ pub fn train_dt(
             t_log = Instant::now();
         }
         if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
-            model.save(dir)?;
-            run.checkpoint(step, &rng)?;
+            run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
         on_progress(&progress);
     }

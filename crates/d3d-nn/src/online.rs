@@ -169,6 +169,8 @@ pub fn train_td3<E: Env>(
     std::fs::create_dir_all(&state_dir).map_err(|e| run_err(&state_dir, e))?;
     // one writer per run folder, for the whole run
     let _lock = crate::run::lock_run(dir)?;
+    // a resume state a kill cut short is finished (or dropped) before it is read
+    crate::checkpoint::recover(&state_dir)?;
     let config_path = dir.join("config.toml");
     let metrics = dir.join("metrics.jsonl");
     let ckpts = dir.join("checkpoints.jsonl");
@@ -377,10 +379,8 @@ pub fn train_td3<E: Env>(
                     &serde_json::to_value(&rec).map_err(|e| run_err(&ckpts, e))?,
                 )?;
                 records.push(rec);
-                // resume state last: a kill before this line resumes from the previous one
-                td3.save(&state_dir.join("nets.safetensors"))?;
-                td3.save_optim(&state_dir.join(OPTIM_FILE))?;
-                buffer.save(&state_dir.join("replay.safetensors"))?;
+                // resume state last, committed as one step: a kill before the commit resumes
+                // from the previous one
                 let st = ResumeState {
                     step,
                     updates: td3.updates,
@@ -388,10 +388,13 @@ pub fn train_td3<E: Env>(
                     rng: rng.clone(),
                     replay_since,
                 };
-                write_atomic(
-                    &state_json,
-                    &serde_json::to_string(&st).map_err(|e| run_err(&state_json, e))?,
-                )?;
+                let text = serde_json::to_string(&st).map_err(|e| run_err(&state_json, e))?;
+                crate::checkpoint::commit(&state_dir, |stage: &Path| -> Result<(), TrainError> {
+                    td3.save(&stage.join("nets.safetensors"))?;
+                    td3.save_optim(&stage.join(OPTIM_FILE))?;
+                    buffer.save(&stage.join("replay.safetensors"))?;
+                    write_atomic(&stage.join("state.json"), &text)
+                })?;
             }
         }
         progress.step = step;
@@ -423,7 +426,7 @@ pub struct ReplayExport {
 }
 
 fn read_resume_state(dir: &Path) -> Result<ResumeState, TrainError> {
-    let p = dir.join("state").join("state.json");
+    let p = crate::checkpoint::file(&dir.join("state"), "state.json");
     let text = std::fs::read_to_string(&p).map_err(|e| {
         run_err(
             dir,
@@ -443,7 +446,7 @@ fn replay_gap(dir: &Path, st: &ResumeState) -> Option<String> {
              without state/replay.safetensors, so the transitions before it are gone",
             st.replay_since
         ))
-    } else if !dir.join("state").join("replay.safetensors").is_file() {
+    } else if !crate::checkpoint::file(&dir.join("state"), "replay.safetensors").is_file() {
         Some(format!(
             "the replay buffer is missing (state/replay.safetensors), so the transitions of \
              steps 0..{} are gone",
@@ -457,7 +460,7 @@ fn replay_gap(dir: &Path, st: &ResumeState) -> Option<String> {
 /// Checks, before a run is continued, that its saved state still has every transition it
 /// collected (see [`export_replay`]); a folder without saved state passes.
 pub fn check_replay_complete(dir: &Path) -> Result<(), TrainError> {
-    if !dir.join("state").join("state.json").is_file() {
+    if !crate::checkpoint::file(&dir.join("state"), "state.json").is_file() {
         return Ok(());
     }
     let st = read_resume_state(dir)?;
@@ -483,7 +486,10 @@ pub fn export_replay(dir: &Path) -> Result<(Dataset, ReplayExport), TrainError> 
     if let Some(why) = replay_gap(dir, &st) {
         return Err(run_err(dir, why));
     }
-    let buffer = ReplayBuffer::read(&dir.join("state").join("replay.safetensors"))?;
+    let buffer = ReplayBuffer::read(&crate::checkpoint::file(
+        &dir.join("state"),
+        "replay.safetensors",
+    ))?;
     if st.step > buffer.capacity() {
         return Err(run_err(
             dir,

@@ -1,7 +1,8 @@
-//! The folder of an offline training run (D3D, DT, DeFog): `config.toml`, `metrics.jsonl`
-//! (one JSON line per logging interval) and, at every checkpoint, `state.json` (the step and
-//! the data-sampling RNG), written atomically after the model's own files, so a folder always
-//! holds a consistent checkpoint to resume from.
+//! The folder of an offline training run (D3D, DT, DeFog, BC): `config.toml`, `metrics.jsonl`
+//! (one JSON line per logging interval) and, at every checkpoint, the model's files with
+//! `state.json` (the step and the data-sampling RNG), committed together as one step
+//! ([`crate::checkpoint::commit`]), so a folder always holds one whole checkpoint to resume
+//! from, whenever a kill or a full disk stops the run.
 //!
 //! Every run folder's `config.toml` starts with `algo = "<tag>"` ([`ALGO_KEY`]), the
 //! algorithm that made it (each algorithm module's `ALGO`), so readers never guess it from
@@ -55,6 +56,9 @@ pub fn lock_run(dir: &Path) -> Result<d3d_core::fsx::DirLock, TrainError> {
     d3d_core::fsx::DirLock::acquire(dir).map_err(|e| run_err(dir, e))
 }
 
+/// The resume state's file name.
+const STATE_FILE: &str = "state.json";
+
 /// `state.json`: where a resumed run continues.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ResumeState {
@@ -78,12 +82,14 @@ impl RunFolder {
     pub fn create(dir: &Path, config_file: &str) -> Result<Self, TrainError> {
         std::fs::create_dir_all(dir).map_err(|e| run_err(dir, e))?;
         let lock = lock_run(dir)?;
+        // a checkpoint a kill cut short is finished (or dropped) before anything reads it
+        crate::checkpoint::recover(dir)?;
         Ok(Self {
             _lock: lock,
             dir: dir.to_path_buf(),
             config: dir.join(config_file),
             metrics: dir.join("metrics.jsonl"),
-            state: dir.join("state.json"),
+            state: dir.join(STATE_FILE),
         })
     }
 
@@ -145,16 +151,23 @@ impl RunFolder {
         append_jsonl(&self.metrics, value)
     }
 
-    /// Marks the model files just written as the checkpoint of `step` (call after them).
-    pub fn checkpoint(&self, step: usize, rng: &ChaCha8Rng) -> Result<(), TrainError> {
+    /// Commits the checkpoint of `step`: the files `save` writes into the folder it is given
+    /// (the model's) and `state.json`, as one step ([`crate::checkpoint::commit`]).
+    pub fn checkpoint(
+        &self,
+        step: usize,
+        rng: &ChaCha8Rng,
+        save: impl FnOnce(&Path) -> Result<(), crate::NnError>,
+    ) -> Result<(), TrainError> {
         let st = ResumeState {
             step,
             rng: rng.clone(),
         };
-        write_atomic(
-            &self.state,
-            &serde_json::to_string(&st).map_err(|e| run_err(&self.state, e))?,
-        )
+        let text = serde_json::to_string(&st).map_err(|e| run_err(&self.state, e))?;
+        crate::checkpoint::commit(&self.dir, |stage: &Path| -> Result<(), TrainError> {
+            save(stage)?;
+            write_atomic(&stage.join(STATE_FILE), &text)
+        })
     }
 }
 

@@ -13,7 +13,8 @@ use d3d_core::planning::Planner;
 use d3d_core::sequence::Normalizer;
 use d3d_core::Dataset;
 use d3d_nn::d3d::{
-    D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch, TrainData,
+    CoarseConfig, D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch,
+    TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::diffusion::{Prediction, Sampler, WarmStartConfig};
@@ -129,6 +130,7 @@ fn overfit_one_trajectory(prediction: Prediction) {
         s: x.narrow(1, 0, 1).squeeze_dim(1).repeat([b, 1]),
         s_next: x.narrow(1, 1, 1).squeeze_dim(1).repeat([b, 1]),
         a: Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)),
+        coarse: None,
     };
     tch::manual_seed(0);
     let mut last = 0.0;
@@ -456,6 +458,7 @@ fn bench_cpu_preset() {
         s: Tensor::randn([b, 11], (Kind::Float, Device::Cpu)),
         s_next: Tensor::randn([b, 11], (Kind::Float, Device::Cpu)),
         a: Tensor::randn([b, 3], (Kind::Float, Device::Cpu)),
+        coarse: None,
     };
     for _ in 0..5 {
         model.train_step(&batch).expect("step");
@@ -488,5 +491,201 @@ fn bench_cpu_preset() {
          {decide_ms:.2} ms (CFG pair, {:?}), 10 envs batched {decide10_ms:.2} ms",
         cfg.unet.dim_mults,
         cfg.sampler.sampler
+    );
+}
+
+/// The tiny preset with a coarse level: C = 2, fine H = 8, coarse 6 states 4 steps apart.
+fn two_level(env: &str) -> D3dConfig {
+    let mut cfg = tiny(env);
+    cfg.coarse = Some(CoarseConfig {
+        stride: 4,
+        tokens: 6,
+        unet: cfg.unet.clone(),
+    });
+    cfg
+}
+
+/// The two-level model overfits one trajectory of 22 states: the fine plan runs from the given
+/// state to the coarse plan's next state, and past it the plan is the coarse plan interpolated
+/// (both levels reproduce the trajectory, so the plan's end points match it).
+#[test]
+fn two_level_model_overfits_one_trajectory_and_the_plan_follows_it() {
+    let _g = setup();
+    let mut cfg = two_level("Toy-v0");
+    for u in [
+        &mut cfg.unet,
+        &mut cfg.coarse.as_mut().expect("coarse").unet,
+    ] {
+        *u = UnetConfig {
+            dim: 16,
+            dim_mults: vec![1, 2],
+            condition_dropout: 0.0,
+            ..UnetConfig::default()
+        };
+    }
+    cfg.prediction = Prediction::X0;
+    cfg.diffusion_steps = 20;
+    cfg.lr = 2e-3;
+    cfg.ema_every = 1;
+    cfg.ema_start = usize::MAX;
+    cfg.sampler.sampler = Sampler::Ddim {
+        steps: 10,
+        eta: 0.0,
+    };
+    let len = cfg.plan_length();
+    assert_eq!(len, 2 + 5 * 4);
+    let mut model = D3dModel::new(&cfg, identity_meta(3, 1), Device::Cpu).expect("model");
+    // s_t = (0.8 sin(0.15t), 0.8 cos(0.15t), 0.02t − 0.2), t = 0..22
+    let traj: Vec<f32> = (0..len)
+        .flat_map(|t| {
+            let t = t as f32;
+            [
+                0.8 * (0.15 * t).sin(),
+                0.8 * (0.15 * t).cos(),
+                0.02 * t - 0.2,
+            ]
+        })
+        .collect();
+    let x = Tensor::from_slice(&traj).reshape([1, len as i64, 3]);
+    let b = 16;
+    let coarse_rows = Tensor::from_slice(&[0i64, 4, 8, 12, 16, 20]);
+    let batch = SequenceBatch {
+        states: x.narrow(1, 0, 8).repeat([b, 1, 1]),
+        returns: Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
+        history: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
+        s: x.narrow(1, 0, 1).squeeze_dim(1).repeat([b, 1]),
+        s_next: x.narrow(1, 1, 1).squeeze_dim(1).repeat([b, 1]),
+        a: Tensor::zeros([b, 1], (Kind::Float, Device::Cpu)),
+        coarse: Some((
+            x.index_select(1, &coarse_rows).repeat([b, 1, 1]),
+            Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
+        )),
+    };
+    tch::manual_seed(0);
+    let mut last = Default::default();
+    for _ in 0..1500 {
+        last = model.train_step(&batch).expect("step");
+    }
+    let d3d_nn::d3d::Losses {
+        diffusion, coarse, ..
+    } = last;
+    assert!(
+        diffusion < 0.05 && coarse > 0.0 && coarse < 0.05,
+        "{last:?}"
+    );
+    // a one-level batch for a two-level model is refused
+    let one = SequenceBatch {
+        coarse: None,
+        ..batch
+    };
+    assert!(model.train_step(&one).is_err());
+
+    let hist = x.narrow(1, 0, 2).repeat([4, 1, 1]);
+    let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
+    let returns = Tensor::full([4, 1], 0.5, (Kind::Float, Device::Cpu));
+    let got = model
+        .sample_normalized(&hist, &ones, &returns, None, Some(1))
+        .expect("sample");
+    assert_eq!(got.size(), [4, len as i64, 3]);
+    // the given state, then the fine plan to position 4 and the coarse plan interpolated
+    // between its states at 4, 8, ..., 20; past 20 its last state
+    let want = |k: usize| -> Vec<f32> {
+        let k = k.min(20);
+        let (lo, frac) = if k <= 4 {
+            (k, 0.0)
+        } else {
+            (k - k % 4, (k % 4) as f32 / 4.0)
+        };
+        let hi = if frac > 0.0 { lo + 4 } else { lo };
+        (0..3)
+            .map(|j| traj[lo * 3 + j] * (1.0 - frac) + traj[hi * 3 + j] * frac)
+            .collect()
+    };
+    let want: Vec<f32> = (0..len).flat_map(want).collect();
+    let want = Tensor::from_slice(&want).reshape([1, len as i64, 3]);
+    let err = (&got - want.repeat([4, 1, 1]))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(err < 0.1, "max error {err}");
+    assert!(got.narrow(1, 0, 1).equal(&hist.narrow(1, 0, 1)));
+    // the fine plan's end point is the coarse plan's state: the interpolation starts there
+    let at4 = got.select(1, 4);
+    let mid = (got.select(1, 4) + got.select(1, 8)) * 0.5;
+    assert!((got.select(1, 6) - mid).abs().max().double_value(&[]) < 1e-5);
+    assert!((at4 - x.select(1, 4)).abs().max().double_value(&[]) < 0.1);
+}
+
+/// A two-level run: the planner's plans span the coarse horizon, warm hints of that length are
+/// taken, resume equals the uninterrupted run, and config errors name the coarse keys.
+#[test]
+fn two_level_planner_resumes_and_validates() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(4, 5);
+    let mut cfg = two_level("Toy-v0");
+    cfg.train_steps = 20;
+    cfg.sampler.warm_start = Some(WarmStartConfig { k0: 3, steps: 2 });
+    let full = tempfile::tempdir().expect("tmp");
+    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {}).expect("full");
+    let metrics = std::fs::read_to_string(full.path().join("metrics.jsonl")).expect("metrics");
+    assert!(metrics.contains("loss/coarse"), "{metrics}");
+    let part = tempfile::tempdir().expect("tmp");
+    let mut first = cfg.clone();
+    first.train_steps = 10;
+    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).expect("first");
+    train_d3d(&cfg, &ds, part.path(), true, Device::Cpu, &mut |_| {}).expect("resume");
+    let read = |d: &std::path::Path| {
+        let mut v = Tensor::read_safetensors(d.join("model.safetensors")).expect("read");
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let (a, b) = (read(full.path()), read(part.path()));
+    assert!(a.iter().any(|(n, _)| n.starts_with("model.coarse.")));
+    assert!(a.iter().any(|(n, _)| n.starts_with("ema.coarse.")));
+    for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+        assert_eq!(na, nb);
+        assert!(ta.equal(tb), "{na} differs after resume");
+    }
+
+    let model = D3dModel::load(full.path(), Device::Cpu, false).expect("load");
+    assert_eq!(model.cfg.coarse, cfg.coarse);
+    let mut p = DiffusionPlanner::new(model);
+    let len = cfg.plan_length();
+    assert_eq!(p.horizon(), len);
+    let hist = vec![
+        vec![vec![0.1, 0.2, 0.3]],
+        vec![vec![0.0, -0.5, 0.2], vec![0.3, 0.1, -0.2]],
+    ];
+    let cold = p.plan(&hist).expect("plan");
+    let hints: Vec<Option<Vec<Vec<f64>>>> = cold.iter().cloned().map(Some).collect();
+    let warm = p.plan_warm(&hist, &hints).expect("warm plan");
+    for plans in [&cold, &warm] {
+        for (pl, hs) in plans.iter().zip(&hist) {
+            assert_eq!(pl.len(), len);
+            assert_eq!(&pl[..hs.len()], &hs[..]);
+            assert!(pl.iter().flatten().all(|x| x.is_finite()));
+        }
+    }
+
+    let text = toml::to_string(&cfg).expect("toml");
+    assert!(text.contains("[coarse]"), "{text}");
+    assert_eq!(toml::from_str::<D3dConfig>(&text).expect("parse"), cfg);
+    assert!(!toml::to_string(&tiny("Toy-v0"))
+        .expect("toml")
+        .contains("coarse"));
+    let bad = |f: &dyn Fn(&mut D3dConfig), what: &str| {
+        let mut c = two_level("Toy-v0");
+        f(&mut c);
+        let e = c.validate().expect_err(what).to_string();
+        assert!(e.contains(what), "{e}");
+    };
+    bad(&|c| c.horizon = 4, "C + coarse.stride");
+    bad(
+        &|c| c.coarse.as_mut().expect("coarse").tokens = 5,
+        "coarse.unet",
+    );
+    bad(
+        &|c| c.coarse.as_mut().expect("coarse").stride = 1,
+        "coarse.stride",
     );
 }

@@ -989,3 +989,28 @@ fn the_next_state_weight_falls_on_the_first_free_position() {
     let w: Vec<f32> = Vec::try_from(weighted.loss_weight().flatten(0, -1)).expect("vec");
     assert_eq!(w, [0.0, 10.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 10.0, 1.0]);
 }
+
+/// `with_goal`: a state fixed at a given position per row, beside the history; it takes no
+/// loss weight, leaves s_{t+1}'s weight where it was, and `apply` writes it.
+#[test]
+fn a_goal_is_inpainted_at_its_position() {
+    let hist = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]).reshape([2, 3, 1]);
+    let lengths = Tensor::from_slice(&[1i64, 3]);
+    let goal = Tensor::from_slice(&[7.0f32, 8.0]).reshape([2, 1]);
+    let pos = Tensor::from_slice(&[3i64, 4]);
+    let inpaint = Inpaint::prefix(&hist, &lengths, 5)
+        .expect("inpaint")
+        .with_next_weight(10.0)
+        .with_goal(&goal, &pos)
+        .expect("goal");
+    let w: Vec<f32> = Vec::try_from(inpaint.loss_weight().flatten(0, -1)).expect("vec");
+    assert_eq!(w, [0.0, 10.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 10.0, 0.0]);
+    let x = Tensor::full([2, 5, 1], -1.0, (Kind::Float, Device::Cpu));
+    let y: Vec<f32> = Vec::try_from(inpaint.apply(&x).flatten(0, -1)).expect("vec");
+    assert_eq!(y, [1.0, -1.0, -1.0, 7.0, -1.0, 4.0, 5.0, 6.0, -1.0, 8.0]);
+    let prefix = || Inpaint::prefix(&hist, &lengths, 5).expect("inpaint");
+    assert!(prefix()
+        .with_goal(&goal, &Tensor::from_slice(&[5i64, 0]))
+        .is_err());
+    assert!(prefix().with_goal(&goal.repeat([1, 2]), &pos).is_err());
+}

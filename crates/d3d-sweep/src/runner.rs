@@ -72,9 +72,13 @@ pub(crate) fn child_command(exe: &Path, args: &[OsString]) -> Command {
 }
 
 /// Starts `exe args` with stdout and stderr appended to `log` (after a `# ...` header line).
+/// The temp files a killed phase left in the log's (the cell's) folder are removed first: the
+/// sweep holds its `out`, and no phase of the cell runs yet.
 pub(crate) fn spawn(exe: &Path, args: &[OsString], log: &Path) -> Result<Child> {
     if let Some(dir) = log.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        d3d_core::fsx::remove_stale_temps(dir)
+            .with_context(|| format!("cannot clean {}", dir.display()))?;
     }
     let mut out = OpenOptions::new()
         .create(true)

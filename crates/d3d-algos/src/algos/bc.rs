@@ -106,7 +106,7 @@ impl Algorithm for Bc {
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
         opts.no_planner_options(format!("{} is a BC run", dir.display()))?;
-        let path = dir.join(d3d_nn::bc::POLICY_FILE);
+        let path = d3d_nn::checkpoint::file(dir, d3d_nn::bc::POLICY_FILE);
         let mut agent =
             LoadedAgent::policy_file(&path, self.tag(), self.name(), "--run", opts.device)?;
         agent
