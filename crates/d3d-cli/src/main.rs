@@ -23,7 +23,8 @@ use clap::{Parser, Subcommand};
 /// d3d: decision-making under random frame dropping (RDMDP), after the D3D paper.
 ///
 /// Environments are named by their Gymnasium IDs (Hopper-v4, Walker2d-v4, HalfCheetah-v4,
-/// Ant-v4, their v5 versions, AdroitHandDoor/Pen/Relocate/Hammer-v1) and behave as Gymnasium's.
+/// Ant-v4, their v5 versions, AdroitHandDoor/Pen/Relocate/Hammer-v1) and behave as Gymnasium's;
+/// AdroitHand*-v2 are the -v1 tasks with D4RL's reward (the reach term's sign fixed).
 #[derive(Parser)]
 #[command(name = "d3d", version, about, long_about = None, propagate_version = true)]
 #[command(after_help = "Examples:\n  \

@@ -1,4 +1,4 @@
-//! Adroit hand tasks (AdroitHandDoor/Pen/Relocate/Hammer-v1) with the semantics of
+//! Adroit hand tasks (AdroitHandDoor/Pen/Relocate/Hammer-v1, and -v2) with the semantics of
 //! gymnasium-robotics 1.4.2: `gymnasium_robotics/envs/adroit_hand/adroit_{door,pen,relocate,
 //! hammer}.py` (model load, actuator gain/bias edits, action rescaling, observations, dense
 //! rewards, `info["success"]`, `reset_model`, `get_env_state`/`set_env_state`), on gymnasium
@@ -14,9 +14,12 @@
 //! - The placement RNG is `ChaCha8Rng`, not NumPy's PCG64: the same seed gives another placement
 //!   than Gymnasium (the placement distributions are Gymnasium's).
 //!
-//! The rewards are those of gymnasium-robotics 1.4.2, which (Gymnasium-Robotics PR #220) differ
-//! from D4RL's `-v0` envs for door, relocate and hammer: the "get to handle / object / hammer"
-//! term is `+0.1·distance` here and `-0.1·distance` in D4RL.
+//! The `-v1` rewards are those of gymnasium-robotics 1.4.2, which differ from D4RL's `-v0` envs
+//! for door, relocate and hammer: the "get to handle / object / hammer" term is `+0.1·distance`
+//! (since gymnasium-robotics 1.2.1's refactor) where D4RL's is `-0.1·distance`, so it pays the
+//! hand for moving away from the object. The `-v2` IDs are the same tasks with D4RL's sign, as
+//! upstream fixed it (Gymnasium-Robotics PRs #220 and #306, released after 1.4.2); pen has no
+//! such term and its `-v2` is its `-v1`. D4RL's normalization constants hold for `-v2`.
 
 use std::sync::Arc;
 
@@ -34,27 +37,63 @@ const FRAME_SKIP: usize = 5;
 /// The data type every task reads from.
 type Data = MjData<Arc<MjModel>>;
 
-/// Builds the Adroit task `id`; `Ok(None)` when `id` is not an Adroit ID.
-/// The Adroit IDs this module builds.
-pub const IDS: &[&str] = &[Door::ID, Pen::ID, Relocate::ID, Hammer::ID];
+/// The Adroit IDs this module builds: gymnasium-robotics 1.4.2's `-v1`, then the `-v2` with
+/// D4RL's reward sign.
+pub const IDS: &[&str] = &[
+    Door::IDS[0],
+    Pen::IDS[0],
+    Relocate::IDS[0],
+    Hammer::IDS[0],
+    Door::IDS[1],
+    Pen::IDS[1],
+    Relocate::IDS[1],
+    Hammer::IDS[1],
+];
 
-pub fn make(id: &str, opts: &EnvOptions) -> Result<Option<Box<dyn MujocoTask>>, EnvError> {
-    fn build<T: Task>() -> Result<Box<dyn MujocoTask>, EnvError> {
-        Ok(Box::new(Adroit::<T>::new()?))
+/// The reward version of an Adroit ID.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Version {
+    /// gymnasium-robotics 1.4.2: the reach term `+0.1·distance`.
+    V1,
+    /// D4RL's and upstream's fix: `-0.1·distance`.
+    V2,
+}
+
+impl Version {
+    /// The sign of the reach term's 0.1·distance.
+    fn reach_sign(self) -> f64 {
+        match self {
+            Self::V1 => 1.0,
+            Self::V2 => -1.0,
+        }
     }
-    let build: fn() -> Result<Box<dyn MujocoTask>, EnvError> = match id {
-        Door::ID => build::<Door>,
-        Pen::ID => build::<Pen>,
-        Relocate::ID => build::<Relocate>,
-        Hammer::ID => build::<Hammer>,
-        _ => return Ok(None),
+}
+
+/// Builds the Adroit task `id`; `Ok(None)` when `id` is not an Adroit ID.
+pub fn make(id: &str, opts: &EnvOptions) -> Result<Option<Box<dyn MujocoTask>>, EnvError> {
+    fn build<T: Task>(version: Version) -> Result<Box<dyn MujocoTask>, EnvError> {
+        Ok(Box::new(Adroit::<T>::new(version)?))
+    }
+    type Build = fn(Version) -> Result<Box<dyn MujocoTask>, EnvError>;
+    fn find<T: Task>(id: &str) -> Option<(Build, Version)> {
+        match T::IDS.iter().position(|i| *i == id)? {
+            0 => Some((build::<T>, Version::V1)),
+            _ => Some((build::<T>, Version::V2)),
+        }
+    }
+    let Some((build, version)) = find::<Door>(id)
+        .or_else(|| find::<Pen>(id))
+        .or_else(|| find::<Relocate>(id))
+        .or_else(|| find::<Hammer>(id))
+    else {
+        return Ok(None);
     };
     if opts.use_contact_forces.is_some() {
         return Err(EnvError::Invalid(format!(
             "`use_contact_forces` is an Ant option; {id} does not take it"
         )));
     }
-    build().map(Some)
+    build(version).map(Some)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -171,8 +210,8 @@ impl StateKey {
 
 /// The part of an Adroit env that differs between tasks.
 trait Task: Sized + Send + 'static {
-    /// Gymnasium ID.
-    const ID: &'static str;
+    /// Gymnasium IDs: the `-v1` and the `-v2` (D4RL's reward sign).
+    const IDS: [&'static str; 2];
     /// Model XML under the assets folder.
     const XML: &'static str;
     const OBS_DIM: usize;
@@ -192,8 +231,9 @@ trait Task: Sized + Send + 'static {
     fn state_keys(&self) -> Vec<StateKey>;
     /// `_get_obs`.
     fn obs(&self, data: &Data) -> Vec<f64>;
-    /// The dense reward of `step` and `info["success"]`.
-    fn reward(&self, data: &Data) -> Outcome;
+    /// The dense reward of `step` and `info["success"]`; `reach` is the sign of the
+    /// "get to the object" term's 0.1·distance ([`Version::reach_sign`]).
+    fn reward(&self, data: &Data, reach: f64) -> Outcome;
 }
 
 /// What a step scores: the dense reward and `info["success"]`.
@@ -205,6 +245,7 @@ struct Outcome {
 /// An Adroit env: gymnasium-robotics' `AdroitHand*Env` inside `TimeLimit`.
 struct Adroit<T: Task> {
     task: T,
+    version: Version,
     sim: Sim,
     spec: EnvSpec,
     /// `np.mean(actuator_ctrlrange, axis=1)` and `0.5 * (high - low)`.
@@ -217,7 +258,11 @@ struct Adroit<T: Task> {
 }
 
 impl<T: Task> Adroit<T> {
-    fn new() -> Result<Self, EnvError> {
+    fn new(version: Version) -> Result<Self, EnvError> {
+        let id = match version {
+            Version::V1 => T::IDS[0],
+            Version::V2 => T::IDS[1],
+        };
         let model = load_model_with_gains(T::XML)?;
         let task = T::new(&model)?;
         let sim = Sim::from_model(Arc::new(model), FRAME_SKIP);
@@ -228,7 +273,7 @@ impl<T: Task> Adroit<T> {
         ] {
             if got != expected {
                 return Err(EnvError::Dimension {
-                    what: format!("{} model ({}) {what}", T::ID, T::XML),
+                    what: format!("{id} model ({}) {what}", T::XML),
                     expected,
                     got,
                 });
@@ -239,7 +284,7 @@ impl<T: Task> Adroit<T> {
         let act_rng = ranges.iter().map(|r| 0.5 * (r[1] - r[0])).collect();
         let act_dim = sim.nu();
         let spec = EnvSpec {
-            id: T::ID.to_string(),
+            id: id.to_string(),
             obs_dim: T::OBS_DIM,
             act_dim,
             max_episode_steps: T::MAX_EPISODE_STEPS,
@@ -247,6 +292,7 @@ impl<T: Task> Adroit<T> {
             action_high: vec![1.0; act_dim],
         };
         let env = Self {
+            version,
             sim,
             spec,
             act_mean,
@@ -260,7 +306,7 @@ impl<T: Task> Adroit<T> {
         let obs_len = env.task.obs(env.sim.data()).len();
         if obs_len != T::OBS_DIM {
             return Err(EnvError::Dimension {
-                what: format!("{} observation", T::ID),
+                what: format!("{id} observation"),
                 expected: T::OBS_DIM,
                 got: obs_len,
             });
@@ -319,7 +365,7 @@ impl<T: Task> Env for Adroit<T> {
         let Some(elapsed) = self.elapsed else {
             return Err(EnvError::Invalid(format!(
                 "{}: step before the first reset",
-                T::ID
+                self.spec.id
             )));
         };
         EnvError::check_vector("action", action, self.spec.act_dim)?;
@@ -330,7 +376,8 @@ impl<T: Task> Env for Adroit<T> {
             .collect();
         self.sim.do_simulation(&ctrl)?;
         let obs = self.task.obs(self.sim.data());
-        let Outcome { reward, success } = self.task.reward(self.sim.data());
+        let reach = self.version.reach_sign();
+        let Outcome { reward, success } = self.task.reward(self.sim.data(), reach);
         let elapsed = elapsed + 1;
         self.elapsed = Some(elapsed);
         Ok(Step {
@@ -367,14 +414,14 @@ impl<T: Task> MujocoTask for Adroit<T> {
             let keys: Vec<_> = self.state_keys.iter().map(|k| k.name).collect();
             return Err(EnvError::Invalid(format!(
                 "{} state: unknown key `{unknown}` (it has {})",
-                T::ID,
+                self.spec.id,
                 keys.join(", ")
             )));
         }
         let mut edits = Vec::new();
         for key in &self.state_keys {
             let Some(field) = key.set else { continue };
-            let what = format!("{} state `{}`", T::ID, key.name);
+            let what = format!("{} state `{}`", self.spec.id, key.name);
             let value = (state.extra.get(key.name))
                 .ok_or_else(|| EnvError::Invalid(format!("{what}: missing")))?;
             EnvError::check_vector(&what, value, field.len())?;
@@ -504,7 +551,7 @@ struct Door {
 }
 
 impl Task for Door {
-    const ID: &'static str = "AdroitHandDoor-v1";
+    const IDS: [&'static str; 2] = ["AdroitHandDoor-v1", "AdroitHandDoor-v2"];
     const XML: &'static str = "gymnasium_robotics/adroit_hand/adroit_door.xml";
     const NQ: usize = 30;
     const ACT_DIM: usize = 28;
@@ -554,12 +601,12 @@ impl Task for Door {
         obs
     }
 
-    fn reward(&self, data: &Data) -> Outcome {
+    fn reward(&self, data: &Data, reach: f64) -> Outcome {
         let goal_distance = data.qpos()[self.door_hinge];
         let success = goal_distance >= 1.35;
         let handle = site_xpos(data, self.handle_site);
         let palm = site_xpos(data, self.grasp_site);
-        let mut reward = 0.1 * norm(&sub(palm, handle));
+        let mut reward = reach * 0.1 * norm(&sub(palm, handle));
         reward += -0.1 * (goal_distance - 1.57) * (goal_distance - 1.57);
         reward += -1e-5 * dot(data.qvel(), data.qvel());
         if goal_distance > 0.2 {
@@ -605,7 +652,7 @@ impl Pen {
 }
 
 impl Task for Pen {
-    const ID: &'static str = "AdroitHandPen-v1";
+    const IDS: [&'static str; 2] = ["AdroitHandPen-v1", "AdroitHandPen-v2"];
     const XML: &'static str = "gymnasium_robotics/adroit_hand/adroit_pen.xml";
     const NQ: usize = 30;
     const ACT_DIM: usize = 24;
@@ -674,7 +721,7 @@ impl Task for Pen {
         obs
     }
 
-    fn reward(&self, data: &Data) -> Outcome {
+    fn reward(&self, data: &Data, _reach: f64) -> Outcome {
         let obj_pos = body_xpos(data, self.obj_body);
         let desired_loc = site_xpos(data, self.eps_ball_site);
         let (obj_orien, desired_orien) = self.orientations(data);
@@ -703,7 +750,7 @@ struct Relocate {
 }
 
 impl Task for Relocate {
-    const ID: &'static str = "AdroitHandRelocate-v1";
+    const IDS: [&'static str; 2] = ["AdroitHandRelocate-v1", "AdroitHandRelocate-v2"];
     const XML: &'static str = "gymnasium_robotics/adroit_hand/adroit_relocate.xml";
     const NQ: usize = 36;
     const ACT_DIM: usize = 30;
@@ -769,13 +816,13 @@ impl Task for Relocate {
         obs
     }
 
-    fn reward(&self, data: &Data) -> Outcome {
+    fn reward(&self, data: &Data, reach: f64) -> Outcome {
         let obj = body_xpos(data, self.obj_body);
         let palm = site_xpos(data, self.grasp_site);
         let target = site_xpos(data, self.target_site);
         let goal_distance = norm(&sub(obj, target));
         let success = goal_distance < 0.1;
-        let mut reward = 0.1 * norm(&sub(palm, obj));
+        let mut reward = reach * 0.1 * norm(&sub(palm, obj));
         if obj[2] > 0.04 {
             reward += 1.0;
             reward += -0.5 * norm(&sub(palm, target));
@@ -804,7 +851,7 @@ struct Hammer {
 }
 
 impl Task for Hammer {
-    const ID: &'static str = "AdroitHandHammer-v1";
+    const IDS: [&'static str; 2] = ["AdroitHandHammer-v1", "AdroitHandHammer-v2"];
     const XML: &'static str = "gymnasium_robotics/adroit_hand/adroit_hammer.xml";
     const NQ: usize = 33;
     const ACT_DIM: usize = 26;
@@ -860,7 +907,7 @@ impl Task for Hammer {
         obs
     }
 
-    fn reward(&self, data: &Data) -> Outcome {
+    fn reward(&self, data: &Data, reach: f64) -> Outcome {
         let hamm = body_xpos(data, self.obj_body);
         let palm = site_xpos(data, self.grasp_site);
         let head = site_xpos(data, self.tool_site);
@@ -868,7 +915,7 @@ impl Task for Hammer {
         let goal = site_xpos(data, self.goal_site);
         let goal_distance = norm(&sub(nail, goal));
         let success = goal_distance < 0.01;
-        let mut reward = 0.1 * norm(&sub(palm, hamm));
+        let mut reward = reach * 0.1 * norm(&sub(palm, hamm));
         reward -= norm(&sub(head, nail));
         reward -= 10.0 * norm(&sub(nail, goal));
         reward -= 1e-2 * norm(data.qvel());

@@ -217,7 +217,8 @@ fn replay(case: &Case) -> Errors {
 fn adroit_matches_gymnasium_robotics() {
     let reference = reference();
     println!("reference: {:?}", reference.versions);
-    for &id in IDS {
+    // gymnasium-robotics 1.4.2 has the -v1 IDs; -v2 is checked against -v1 below
+    for &id in IDS.iter().filter(|id| id.ends_with("-v1")) {
         let cases: Vec<&Case> = reference.cases.iter().filter(|c| c.id == id).collect();
         assert!(cases.len() >= 3, "{id}: too few reference cases");
         let mut total = Errors::default();
@@ -407,4 +408,56 @@ fn state_round_trip_time_limit_and_errors() {
         use_contact_forces: Some(true),
     };
     assert!(make("AdroitHandDoor-v1", &ant_opts).is_err());
+}
+
+/// `-v2` is `-v1` with D4RL's sign on the "get to the object" term: the same trajectory from the
+/// same seed and actions, and a reward lower by 0.2·distance(palm, object), read from the
+/// observation (door: palm − handle; relocate: palm − ball; hammer: palm and hammer); pen's the
+/// same.
+#[test]
+fn v2_flips_the_reach_term_only() {
+    let dist = |a: &[f64], b: &[f64]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let reach = |task: &str, o: &[f64]| -> f64 {
+        let n = o.len();
+        let zero = [0.0; 3];
+        match task {
+            "Door" => dist(&o[n - 4..n - 1], &zero),
+            "Relocate" => dist(&o[n - 9..n - 6], &zero),
+            "Hammer" => dist(&o[n - 13..n - 10], &o[n - 10..n - 7]),
+            _ => 0.0,
+        }
+    };
+    for task in ["Door", "Pen", "Relocate", "Hammer"] {
+        let (v1, v2) = (format!("AdroitHand{task}-v1"), format!("AdroitHand{task}-v2"));
+        let (mut a, mut b) = (new_task(&v1), new_task(&v2));
+        assert_eq!(b.spec().id, v2);
+        assert_eq!(a.spec().obs_dim, b.spec().obs_dim);
+        assert_eq!(a.reset(Some(3)).expect("reset"), b.reset(Some(3)).expect("reset"));
+        let act_dim = a.spec().act_dim;
+        let mut moved = 0.0f64;
+        for t in 0..40 {
+            let act: Vec<f32> = (0..act_dim)
+                .map(|j| (0.37 * (t * act_dim + j) as f32).sin())
+                .collect();
+            let (sa, sb) = (a.step(&act).expect("step"), b.step(&act).expect("step"));
+            assert_eq!(sa.obs, sb.obs, "{task} step {t}");
+            assert_eq!(sa.success, sb.success);
+            let want = sa.reward - 0.2 * reach(task, &sa.obs);
+            assert!(
+                (sb.reward - want).abs() < 1e-9,
+                "{task} step {t}: v2 {} v1 {} reach {}",
+                sb.reward,
+                sa.reward,
+                reach(task, &sa.obs)
+            );
+            moved = moved.max((sa.reward - sb.reward).abs());
+        }
+        assert_eq!(moved > 0.0, task != "Pen", "{task}: the rewards differ by {moved}");
+    }
 }
