@@ -13,6 +13,7 @@ use d3d_core::{
     RandomAgent, SettingResult,
 };
 use d3d_mujoco::{EnvOptions, MujocoTask};
+use d3d_nn::dapg::{DapgAction, DapgAgent, DapgPolicy};
 use d3d_nn::diffusion::{Sampler, WarmStartConfig};
 use d3d_nn::policy::ActorPolicy;
 
@@ -140,6 +141,49 @@ impl LoadedAgent {
             summary: format!("{name} policy {}", path.display()),
             extra,
             agent: Box::new(Hold::new(policy)),
+        })
+    }
+
+    /// A DAPG expert of an Adroit task (a JSON export, `policies/adroit-dapg/`), acting with
+    /// its mean or sampled action clipped to `env`'s bounds; it holds the last received
+    /// observation at a dropped frame.
+    pub fn dapg(path: &Path, action: DapgAction, env: &str) -> Result<Self> {
+        let policy =
+            DapgPolicy::load(path).context_with(|| format!("--policy {}", path.display()))?;
+        let spec = d3d_mujoco::make(env, &EnvOptions::default())?
+            .spec()
+            .clone();
+        crate::ensure!(
+            (policy.obs_dim, policy.act_dim) == (spec.obs_dim, spec.act_dim),
+            "--policy {}: a DAPG policy of {}/{} obs/act dims, {env} has {}/{}",
+            path.display(),
+            policy.obs_dim,
+            policy.act_dim,
+            spec.obs_dim,
+            spec.act_dim
+        );
+        let mut extra = BTreeMap::new();
+        extra.insert("policy".into(), path.display().to_string().into());
+        let how = match action {
+            DapgAction::Mean => "mean",
+            DapgAction::Sample => "sampled",
+        };
+        extra.insert("dapg_action".into(), how.into());
+        Ok(Self {
+            algo: "dapg".into(),
+            name: "DAPG".into(),
+            origin: "--policy".into(),
+            env_rule: EnvRule::Policy { env: env.into() },
+            dims: Some((policy.obs_dim, policy.act_dim)),
+            use_contact_forces: None,
+            summary: format!("DAPG policy {} ({how} action)", path.display()),
+            extra,
+            agent: Box::new(Hold::new(DapgAgent::new(
+                policy,
+                action,
+                spec.action_low,
+                spec.action_high,
+            ))),
         })
     }
 

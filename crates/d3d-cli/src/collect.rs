@@ -4,8 +4,9 @@
 //! envs per step, the simulators stepped in parallel) and are written in a fixed order, so the
 //! same seed gives identical arrays. Output keys: observations, actions, rewards, terminals,
 //! timeouts, next_observations, infos/qpos, infos/qvel, metadata/* (env, policy, seed, noise,
-//! d3d version, mkl_cbwr). The last episode is cut at `--transitions` (kept, read back as
-//! truncated).
+//! d3d version, mkl_cbwr); on Adroit also infos/success (the task's flag at each step), and with
+//! a DAPG policy D4RL's infos/action_mean and infos/action_log_std. The last episode is cut at
+//! `--transitions` (kept, read back as truncated).
 //!
 //! Same arrays on every x86-64 CPU, not only on one machine: `run` pins MKL's code path
 //! ([`d3d_algos::runtime::pin_mkl_path`]) and records it as metadata/mkl_cbwr. Without it a
@@ -17,9 +18,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
+use d3d_algos::policies::PolicyChoice;
 use d3d_core::dataset::{Array, ArrayData, MetaValue};
 use d3d_core::{Dataset, Env};
 use d3d_mujoco::{EnvOptions, MujocoTask};
+use d3d_nn::dapg::{DapgAction, DapgPolicy};
 use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
@@ -32,7 +35,9 @@ pub struct CollectArgs {
     /// Gymnasium ID of the task.
     #[arg(long)]
     env: String,
-    /// `expert`, `medium` (shipped TD3 policies of the env), `random`, or a policy file.
+    /// `expert`, `medium` (shipped TD3 policies of the env), `random`, `dapg` / `dapg-sample`
+    /// (an Adroit task's DAPG expert, mean or sampled action; D4RL's expert data: sampled), or
+    /// a policy file.
     #[arg(long, default_value = "expert")]
     policy: String,
     /// Comma-separated policies whose datasets are concatenated (e.g. `medium,expert` makes
@@ -74,6 +79,11 @@ struct Episode {
     next: Vec<f32>,
     qpos: Vec<f64>,
     qvel: Vec<f64>,
+    /// The task's success flag per step (Adroit).
+    success: Vec<bool>,
+    /// DAPG: the Gaussian's mean and log std per step ([n, act]).
+    act_mean: Vec<f32>,
+    act_log_std: Vec<f32>,
 }
 
 impl Episode {
@@ -92,6 +102,11 @@ impl Episode {
         self.next.extend_from_slice(&other.next[..n * o]);
         self.qpos.extend_from_slice(&other.qpos[..n * q]);
         self.qvel.extend_from_slice(&other.qvel[..n * v]);
+        self.success
+            .extend_from_slice(&other.success[..n.min(other.success.len())]);
+        let m = (n * a).min(other.act_mean.len());
+        self.act_mean.extend_from_slice(&other.act_mean[..m]);
+        self.act_log_std.extend_from_slice(&other.act_log_std[..m]);
     }
 }
 
@@ -102,11 +117,21 @@ fn f32s(x: &[f64]) -> impl Iterator<Item = f32> + '_ {
 /// The most envs `collect` steps together (each holds a MuJoCo model and data).
 const MAX_ENVS: usize = 4096;
 
-/// Rolls `policy` (None: uniform random) out until `n` transitions are collected.
+/// What rolls out.
+enum Policy {
+    /// Uniform random actions.
+    Random,
+    /// A frozen actor (TD3's, BC's).
+    Actor(ActorPolicy),
+    /// An Adroit task's DAPG expert.
+    Dapg(DapgPolicy, DapgAction),
+}
+
+/// Rolls `policy` out until `n` transitions are collected.
 fn collect_one(
     args: &CollectArgs,
     opts: &EnvOptions,
-    policy: Option<&ActorPolicy>,
+    policy: &Policy,
     seed: u64,
     bar: &ProgressBar,
 ) -> Result<(Episode, (usize, usize, usize, usize))> {
@@ -137,9 +162,30 @@ fn collect_one(
     let mut eps: Vec<Episode> = (0..n_envs).map(|_| Episode::default()).collect();
     let mut out = Episode::default();
     while out.len() < args.transitions {
+        let mut means: Vec<Vec<f64>> = Vec::new();
         let mut actions: Vec<Vec<f32>> = match policy {
-            Some(p) => p.act_batch(&obs)?,
-            None => rngs
+            Policy::Actor(p) => p.act_batch(&obs)?,
+            Policy::Dapg(p, how) => {
+                means = obs.iter().map(|o| p.mean(o)).collect::<Result<_, _>>()?;
+                means
+                    .iter()
+                    .zip(rngs.iter_mut())
+                    .map(|(m, r)| {
+                        m.iter()
+                            .zip(p.log_std())
+                            .zip(spec.action_low.iter().zip(&spec.action_high))
+                            .map(|((m, l), (lo, hi))| {
+                                let x = match how {
+                                    DapgAction::Mean => *m,
+                                    DapgAction::Sample => m + l.exp() * normal.sample(&mut *r),
+                                };
+                                (x as f32).clamp(*lo, *hi)
+                            })
+                            .collect()
+                    })
+                    .collect()
+            }
+            Policy::Random => rngs
                 .iter_mut()
                 .map(|r| {
                     spec.action_low
@@ -174,6 +220,13 @@ fn collect_one(
             ep.next.extend(f32s(&st.obs));
             ep.qpos.extend_from_slice(&states[i].qpos);
             ep.qvel.extend_from_slice(&states[i].qvel);
+            if let Some(ok) = st.success {
+                ep.success.push(ok);
+            }
+            if let (Some(m), Policy::Dapg(p, _)) = (means.get(i), policy) {
+                ep.act_mean.extend(f32s(m));
+                ep.act_log_std.extend(f32s(p.log_std()));
+            }
             if st.terminated || st.truncated {
                 let room = args.transitions - out.len().min(args.transitions);
                 let take = ep.len().min(room);
@@ -250,29 +303,42 @@ fn collect(args: &CollectArgs) -> Result<()> {
     let mut dims = (spec.obs_dim, spec.act_dim, 0, 0);
     for (j, name) in parts.iter().enumerate() {
         bar.set_message(format!("{} {name}", args.env));
-        let path = d3d_algos::policies::resolve_policy(name, &args.env)
-            .map(d3d_algos::policies::PolicyChoice::into_path)
+        let choice = d3d_algos::policies::resolve_policy(name, &args.env)
             .with_context(|| format!("--policy {name}"))?;
-        let policy = path
-            .as_deref()
-            .map(|p| {
-                ActorPolicy::load(p, tch::Device::Cpu)
-                    .with_context(|| format!("--policy {}", p.display()))
-            })
-            .transpose()?;
-        if let Some(p) = &policy {
-            anyhow::ensure!(
-                p.meta.obs_dim == spec.obs_dim && p.meta.act_dim == spec.act_dim,
-                "--policy {name}: made for {} ({}/{} dims), not {} ({}/{})",
-                p.meta.env,
-                p.meta.obs_dim,
-                p.meta.act_dim,
-                spec.id,
-                spec.obs_dim,
-                spec.act_dim
-            );
-        }
-        let (part, d) = collect_one(args, &opts, policy.as_ref(), args.seed + j as u64, &bar)?;
+        let policy = match choice {
+            PolicyChoice::Random => Policy::Random,
+            PolicyChoice::File(p) => {
+                let actor = ActorPolicy::load(&p, tch::Device::Cpu)
+                    .with_context(|| format!("--policy {}", p.display()))?;
+                let m = &actor.meta;
+                anyhow::ensure!(
+                    m.obs_dim == spec.obs_dim && m.act_dim == spec.act_dim,
+                    "--policy {name}: made for {} ({}/{} dims), not {} ({}/{})",
+                    m.env,
+                    m.obs_dim,
+                    m.act_dim,
+                    spec.id,
+                    spec.obs_dim,
+                    spec.act_dim
+                );
+                Policy::Actor(actor)
+            }
+            PolicyChoice::Dapg { path, action } => {
+                let p = DapgPolicy::load(&path)
+                    .with_context(|| format!("--policy {}", path.display()))?;
+                anyhow::ensure!(
+                    p.obs_dim == spec.obs_dim && p.act_dim == spec.act_dim,
+                    "--policy {name}: a DAPG policy of {}/{} dims, {} has {}/{}",
+                    p.obs_dim,
+                    p.act_dim,
+                    spec.id,
+                    spec.obs_dim,
+                    spec.act_dim
+                );
+                Policy::Dapg(p, action)
+            }
+        };
+        let (part, d) = collect_one(args, &opts, &policy, args.seed + j as u64, &bar)?;
         dims = d;
         let n = part.len();
         all.extend(&part, n, dims);
@@ -290,6 +356,23 @@ fn collect(args: &CollectArgs) -> Result<()> {
         "qvel".into(),
         Array::new(vec![n, v], ArrayData::F64(all.qvel))?,
     );
+    if all.success.len() == n {
+        ds.infos.insert(
+            "success".into(),
+            Array::new(vec![n], ArrayData::Bool(all.success))?,
+        );
+    }
+    // a mix with other policies has no DAPG statistics for their steps: none are written
+    if all.act_mean.len() == n * a {
+        ds.infos.insert(
+            "action_mean".into(),
+            Array::new(vec![n, a], ArrayData::F32(all.act_mean))?,
+        );
+        ds.infos.insert(
+            "action_log_std".into(),
+            Array::new(vec![n, a], ArrayData::F32(all.act_log_std))?,
+        );
+    }
     let mut meta = BTreeMap::new();
     meta.insert("env".to_string(), MetaValue::Str(args.env.clone()));
     meta.insert("policy".to_string(), MetaValue::Str(parts.join(",")));

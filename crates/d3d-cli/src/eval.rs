@@ -106,8 +106,10 @@ pub struct EvalArgs {
     /// Gymnasium ID of the task (a policy file's own env by default).
     #[arg(long)]
     env: Option<String>,
-    /// `random`, `expert` or `medium` (the shipped TD3 policies of the env, policies/ENV/), or
-    /// a policy file (NAME.safetensors with NAME.json beside it, e.g. from train-online).
+    /// `random`, `expert` or `medium` (the shipped TD3 policies of the env, policies/ENV/),
+    /// `dapg` or `dapg-sample` (an Adroit task's DAPG expert, its mean or sampled action;
+    /// needs --env), or a policy file (NAME.safetensors with NAME.json beside it, e.g. from
+    /// train-online).
     #[arg(long, default_value = "random")]
     policy: String,
     #[command(flatten)]
@@ -196,11 +198,26 @@ impl EvalProgress for Bar {
     }
 }
 
-/// The table of results, one row per setting.
+/// The table of results, one row per setting; on Adroit also the success rates (the episodes
+/// that ended in success, and those with success on more than 25 steps, pen 20: DAPG's and
+/// D4RL's criterion).
 fn print_results(results: &[SettingResult]) {
+    let adroit = results.iter().any(|s| s.success_rate.is_some());
+    let success = |s: &SettingResult| match (s.success_rate, s.episode_success_rate) {
+        (Some(end), Some(long)) => format!(" {:>7.0}% {:>7.0}%", 100.0 * end, 100.0 * long),
+        (Some(end), None) => format!(" {:>7.0}% {:>8}", 100.0 * end, "-"),
+        _ => format!(" {:>8} {:>8}", "-", "-"),
+    };
     println!(
-        "{:>6} {:>9} {:>20} {:>16} {:>9} {:>8} {:>9}",
-        "μ", "estim.", "true return", "normalized", "dropped", "longest", "subst.MAE"
+        "{:>6} {:>9} {:>20} {:>16} {:>9} {:>8} {:>9}{}",
+        "μ",
+        "estim.",
+        "true return",
+        "normalized",
+        "dropped",
+        "longest",
+        "subst.MAE",
+        if adroit { "  success  success>" } else { "" }
     );
     for s in results {
         let norm = match (s.normalized_mean, s.normalized_ci95) {
@@ -208,14 +225,15 @@ fn print_results(results: &[SettingResult]) {
             _ => "-".into(),
         };
         println!(
-            "{:>6.2} {:>9} {:>20} {:>16} {:>9.3} {:>8} {:>9}",
+            "{:>6.2} {:>9} {:>20} {:>16} {:>9.3} {:>8} {:>9}{}",
             s.drop_rate,
-            s.estimation,
+            s.estimation.to_string(),
             format!("{:.1} ± {:.1}", s.return_mean, s.return_ci95),
             norm,
             s.drop_fraction,
             s.longest_dropped_run,
-            s.substitution_mae.map_or("-".into(), |m| format!("{m:.4}"))
+            s.substitution_mae.map_or("-".into(), |m| format!("{m:.4}")),
+            if adroit { success(s) } else { String::new() }
         );
     }
 }
@@ -241,6 +259,7 @@ fn load(args: &EvalArgs, device: tch::Device) -> Result<LoadedAgent> {
         PolicyChoice::File(path) => {
             LoadedAgent::policy_file(&path, "td3", "TD3", "--policy", device)?
         }
+        PolicyChoice::Dapg { path, action } => LoadedAgent::dapg(&path, action, &env_guess)?,
     })
 }
 

@@ -111,6 +111,7 @@ mod tests {
             seed: 0,
             terminated: false,
             success: None,
+            success_steps: None,
             substitution_mae: None,
             drops: DropStats {
                 true_return: r,

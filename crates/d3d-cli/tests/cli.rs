@@ -437,3 +437,104 @@ fn sizes_are_bounded_and_many_episodes_run_in_turns() {
     let seeds: Vec<u64> = eps.iter().filter_map(|e| e["seed"].as_u64()).collect();
     assert_eq!(seeds, (0..300).collect::<Vec<u64>>());
 }
+
+/// The DAPG experts: `eval --policy dapg` on an Adroit task reports both success rates, and
+/// `collect --policy dapg-sample` writes D4RL's extra keys; `dapg` elsewhere is one line.
+#[test]
+fn dapg_policies_evaluate_and_collect() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let json = dir.path().join("r.json");
+    let out = d3d(&[
+        "eval",
+        "--env",
+        "AdroitHandDoor-v2",
+        "--policy",
+        "dapg",
+        "--drop-rates",
+        "0",
+        "--episodes",
+        "2",
+        "--threads",
+        "1",
+        "--json",
+        json.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_eq!(r["algo"], "dapg");
+    let setting = &r["results"][0];
+    assert_eq!(setting["episode_success_rate"], 1.0, "{setting}");
+    assert!(
+        setting["episodes"][0]["success_steps"]
+            .as_u64()
+            .expect("steps")
+            > 25
+    );
+
+    let data = dir.path().join("door.hdf5");
+    let out = d3d(&[
+        "collect",
+        "--env",
+        "AdroitHandDoor-v2",
+        "--policy",
+        "dapg-sample",
+        "--transitions",
+        "300",
+        "--envs",
+        "2",
+        "--threads",
+        "1",
+        "--out",
+        data.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let f = hdf5::File::open(&data).expect("open");
+    let mean: Vec<f32> = f
+        .dataset("infos/action_mean")
+        .expect("mean")
+        .read_raw()
+        .expect("r");
+    let act: Vec<f32> = f
+        .dataset("actions")
+        .expect("actions")
+        .read_raw()
+        .expect("r");
+    let std: Vec<f32> = f
+        .dataset("infos/action_log_std")
+        .expect("std")
+        .read_raw()
+        .expect("r");
+    assert_eq!((mean.len(), std.len()), (300 * 28, 300 * 28));
+    assert!(
+        mean.iter().zip(&act).any(|(m, a)| m != a),
+        "sampled, not the mean"
+    );
+    let success: Vec<bool> = f
+        .dataset("infos/success")
+        .expect("success")
+        .read_raw()
+        .expect("r");
+    assert_eq!(success.len(), 300);
+
+    assert_bad_input(
+        &d3d(&[
+            "eval",
+            "--env",
+            "Hopper-v4",
+            "--policy",
+            "dapg",
+            "--episodes",
+            "1",
+        ]),
+        &["--policy dapg", "Adroit"],
+    );
+}

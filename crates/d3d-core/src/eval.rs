@@ -82,6 +82,10 @@ pub struct EpisodeResult {
     pub terminated: bool,
     /// Adroit: success at the last step, where the task defines it.
     pub success: Option<bool>,
+    /// Adroit: steps on which the task reported success (DAPG's and D4RL's per-episode
+    /// criterion counts them, [`crate::scores::success_min_steps`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_steps: Option<usize>,
     /// Mean absolute error of the substituted states against the true ones, over the dropped
     /// steps of the episode (`None` when nothing was substituted).
     pub substitution_mae: Option<f64>,
@@ -116,6 +120,7 @@ pub fn run_episodes<E: Env>(
     let mut obs: Vec<Option<Vec<f64>>> = first.into_iter().map(Some).collect();
     // per env: (sum of |substitute - truth| / dim, number of substituted steps)
     let mut sub_err = vec![(0.0f64, 0usize); n];
+    let mut success_steps = vec![0usize; n];
     let mut reward = vec![0.0; n];
     let mut active = vec![true; n];
     let mut results: Vec<Option<EpisodeResult>> = vec![None; n];
@@ -152,6 +157,7 @@ pub fn run_episodes<E: Env>(
                 continue;
             };
             reward[i] = st.reward;
+            success_steps[i] += usize::from(st.success == Some(true));
             obs[i] = st.obs;
             truth[i] = st.true_obs;
             if st.terminated || st.truncated {
@@ -162,6 +168,7 @@ pub fn run_episodes<E: Env>(
                     seed: seeds[i],
                     terminated: st.terminated,
                     success: st.success,
+                    success_steps: st.success.map(|_| success_steps[i]),
                     substitution_mae: (sub_err[i].1 > 0)
                         .then(|| sub_err[i].0 / sub_err[i].1 as f64),
                     drops,
@@ -395,6 +402,10 @@ pub struct SettingResult {
     pub substitution_mae: Option<f64>,
     /// Adroit: fraction of episodes that ended in success.
     pub success_rate: Option<f64>,
+    /// Adroit: fraction of episodes with success on more than
+    /// [`crate::scores::success_min_steps`] steps (DAPG's and D4RL's criterion).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_success_rate: Option<f64>,
     pub episodes: Vec<EpisodeResult>,
 }
 
@@ -416,6 +427,11 @@ impl SettingResult {
         let dropped: usize = episodes.iter().map(|e| e.drops.dropped).sum();
         let maes: Vec<f64> = episodes.iter().filter_map(|e| e.substitution_mae).collect();
         let successes: Option<Vec<bool>> = episodes.iter().map(|e| e.success).collect();
+        let min_steps = crate::scores::success_min_steps(env_id);
+        let long_successes: Option<Vec<bool>> = episodes
+            .iter()
+            .map(|e| e.success_steps.map(|n| n > min_steps))
+            .collect();
         Self {
             drop_rate,
             estimation,
@@ -432,6 +448,9 @@ impl SettingResult {
             substitution_mae: (!maes.is_empty())
                 .then(|| maes.iter().sum::<f64>() / maes.len() as f64),
             success_rate: successes
+                .filter(|s| !s.is_empty())
+                .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
+            episode_success_rate: long_successes
                 .filter(|s| !s.is_empty())
                 .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
             returns,

@@ -92,6 +92,17 @@ pub fn normalized_score(id: &str, episode_return: f64) -> Option<f64> {
     score_ref(id).map(|r| 100.0 * (episode_return - r.min) / (r.max - r.min))
 }
 
+/// DAPG's and D4RL's per-episode success criterion on the Adroit tasks: an episode succeeds when
+/// the task reports success on more than this many steps (pen: 20 of its 100, the others 25 of
+/// 200).
+pub fn success_min_steps(env_id: &str) -> usize {
+    if env_id.starts_with("AdroitHandPen") {
+        20
+    } else {
+        25
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -434,11 +434,17 @@ fn v2_flips_the_reach_term_only() {
         }
     };
     for task in ["Door", "Pen", "Relocate", "Hammer"] {
-        let (v1, v2) = (format!("AdroitHand{task}-v1"), format!("AdroitHand{task}-v2"));
+        let (v1, v2) = (
+            format!("AdroitHand{task}-v1"),
+            format!("AdroitHand{task}-v2"),
+        );
         let (mut a, mut b) = (new_task(&v1), new_task(&v2));
         assert_eq!(b.spec().id, v2);
         assert_eq!(a.spec().obs_dim, b.spec().obs_dim);
-        assert_eq!(a.reset(Some(3)).expect("reset"), b.reset(Some(3)).expect("reset"));
+        assert_eq!(
+            a.reset(Some(3)).expect("reset"),
+            b.reset(Some(3)).expect("reset")
+        );
         let act_dim = a.spec().act_dim;
         let mut moved = 0.0f64;
         for t in 0..40 {
@@ -458,6 +464,10 @@ fn v2_flips_the_reach_term_only() {
             );
             moved = moved.max((sa.reward - sb.reward).abs());
         }
-        assert_eq!(moved > 0.0, task != "Pen", "{task}: the rewards differ by {moved}");
+        assert_eq!(
+            moved > 0.0,
+            task != "Pen",
+            "{task}: the rewards differ by {moved}"
+        );
     }
 }

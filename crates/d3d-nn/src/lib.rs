@@ -29,6 +29,7 @@ pub mod bc;
 pub mod checkpoint;
 pub mod d3d;
 pub mod d3d_train;
+pub mod dapg;
 pub mod diffusion;
 pub mod dt;
 pub mod dt_train;
