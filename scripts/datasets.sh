@@ -1,22 +1,36 @@
 #!/usr/bin/env bash
-# Makes d3d's own D4RL-layout datasets from the shipped TD3 policies and writes the table in
+# Makes d3d's own D4RL-layout datasets from the shipped policies and writes the table in
 # docs/datasets.md from `d3d dataset info` (so the doc and the files agree by construction).
 # Datasets go to data/ (ignored by git; regenerate with this script).
 #
-#   scripts/datasets.sh Hopper-v4 [Walker2d-v4 ...]     (default: every env with policies/ENV/)
+#   scripts/datasets.sh Hopper-v4 [AdroitHandDoor-v2 ...]
+#   (default: every env with policies/ENV/, then the four AdroitHand*-v2)
 #
-# Levels, as D4RL's: expert (1M transitions of the expert policy), medium (1M of the medium
-# checkpoint of the same run), medium-expert (the two concatenated, 2M).
+# Locomotion levels, as D4RL's: expert (1M transitions of the TD3 expert policy), medium (1M of
+# the medium checkpoint of the same run), medium-expert (the two concatenated, 2M).
+# Adroit levels, D4RL's recipe with the DAPG experts (policies/adroit-dapg/): expert (5000
+# episodes of the sampled DAPG action: 1M transitions, pen 500k); cloned (half the expert's
+# size of rollouts of a BC policy trained on 25 demonstration episodes, then those episodes
+# repeated for the other half; D4RL had 25 human demonstrations, we have none and use 25
+# episodes of the DAPG policy, seed 1000). The demonstrations and the BC run are kept as
+# data/<env>-demos.hdf5 and runs/bc-<env>-demos/.
 # THREADS=1 passes `--threads 1` to collect (beside other busy jobs; the arrays are the same).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D3D=./target/release/d3d
 N=${N:-1000000}
 SEED=${SEED:-0}
+# Adroit: expert episodes and demonstration episodes (D4RL: 5000 and 25); BC_STEPS overrides
+# the BC run's steps (its `cpu` preset: 100k); small values make a smoke run
+EPISODES=${EPISODES:-5000}
+DEMOS=${DEMOS:-25}
+bc_steps=()
+if [ -n "${BC_STEPS:-}" ]; then bc_steps=(--steps "$BC_STEPS"); fi
 mkdir -p data docs
 envs=("$@")
 if [ ${#envs[@]} -eq 0 ]; then
     for d in policies/*/; do [ -e "$d/expert.safetensors" ] && envs+=("$(basename "$d")"); done
+    envs+=(AdroitHandDoor-v2 AdroitHandPen-v2 AdroitHandRelocate-v2 AdroitHandHammer-v2)
 fi
 rows=data/datasets_rows.tsv
 : > "$rows.new"
@@ -26,14 +40,29 @@ for env in "${envs[@]}"; do
     if [ "${env%%-*}" = Ant ]; then extra=(--use-contact-forces true); fi
     threads=()
     if [ -n "${THREADS:-}" ]; then threads=(--threads "$THREADS"); fi
-    for level in expert medium medium-expert; do
+    levels=(expert medium medium-expert)
+    case $env in AdroitHand*) levels=(expert cloned) ;; esac
+    # Adroit: 5000 episodes (200 steps, pen 100), and 25 of them as the demonstrations
+    limit=200
+    case $env in AdroitHandPen*) limit=100 ;; esac
+    for level in "${levels[@]}"; do
         out=data/$lower-$level.hdf5
-        if [ $level = medium-expert ]; then
+        start=$(date +%s)
+        if [ "${env#AdroitHand}" != "$env" ] && [ $level = expert ]; then
+            cmd="d3d collect --env $env --policy dapg-sample --transitions $((EPISODES * limit)) --seed $SEED --out $out"
+        elif [ $level = cloned ]; then
+            demos=data/$lower-demos.hdf5
+            bc=runs/bc-$lower-demos
+            $D3D collect --env "$env" --policy dapg-sample --transitions $((DEMOS * limit)) --seed 1000 --out "$demos" "${threads[@]}"
+            resume=()
+            if [ -e "$bc/config.toml" ]; then resume=(--resume); fi
+            $D3D train --algo bc --env "$env" --dataset "$demos" --preset cpu --seed 0 --out "$bc" "${resume[@]}" "${bc_steps[@]}" "${threads[@]}"
+            cmd="d3d collect --env $env --mix $bc/policy.safetensors,dataset:$demos --transitions $((EPISODES * limit / 2)) --seed $SEED --out $out"
+        elif [ $level = medium-expert ]; then
             cmd="d3d collect --env $env --mix medium,expert --transitions $N --seed $SEED ${extra[*]} --out $out"
         else
             cmd="d3d collect --env $env --policy $level --transitions $N --seed $SEED ${extra[*]} --out $out"
         fi
-        start=$(date +%s)
         $D3D ${cmd#d3d } "${threads[@]}"
         secs=$(( $(date +%s) - start ))
         info=$($D3D dataset info "$out" --env "$env" --json)
@@ -46,12 +75,14 @@ mv "$rows.new" "$rows"
 python3 - "$rows" <<'PY'
 import json, sys
 rows = [l.rstrip("\n").split("\t") for l in open(sys.argv[1]) if l.strip()]
-table = ["| env | level | transitions | episodes | return mean ± std | normalized | collect time | command |",
-         "|---|---|---|---|---|---|---|---|"]
+table = ["| env | level | transitions | episodes | return mean ± std | normalized | success | collect time | command |",
+         "|---|---|---|---|---|---|---|---|---|"]
 for env, level, info, cmd, secs in rows:
     d = json.loads(info)
+    success = f"{100 * d['success_rate']:.1f}%" if d.get("success_rate") is not None else "–"
     table.append(f"| {env} | {level} | {d['transitions']:,} | {d['episodes']:,} | "
-                 f"{d['return_mean']:.1f} ± {d['return_std']:.1f} | {d['normalized_score']:.1f} | {secs} s | `{cmd}` |")
+                 f"{d['return_mean']:.1f} ± {d['return_std']:.1f} | {d['normalized_score']:.1f} | "
+                 f"{success} | {secs} s | `{cmd}` |")
 begin, end = "<!-- datasets:begin (scripts/datasets.sh) -->", "<!-- datasets:end -->"
 try:
     doc = open("docs/datasets.md").read()
@@ -64,6 +95,13 @@ old, tail = rest.split(end, 1)
 # rows of envs this run did not make are kept
 made = {r[0] for r in rows}
 kept = [l for l in old.strip().splitlines()[2:] if l.split("|")[1].strip() not in made]
+# rows written before the success column get one
+def with_success(line):
+    cells = [c.strip() for c in line.strip().strip("|").split("|")]
+    if len(cells) == 8:
+        cells.insert(6, "–")
+    return "| " + " | ".join(cells) + " |"
+kept = [with_success(l) for l in kept]
 table = table[:2] + sorted(kept + table[2:], key=lambda l: l.split("|")[1].strip())
 open("docs/datasets.md", "w").write(head + begin + "\n" + "\n".join(table) + "\n" + end + tail)
 print("\n".join(table))

@@ -41,7 +41,10 @@ pub struct CollectArgs {
     #[arg(long, default_value = "expert")]
     policy: String,
     /// Comma-separated policies whose datasets are concatenated (e.g. `medium,expert` makes
-    /// medium-expert); each contributes --transitions. Overrides --policy.
+    /// medium-expert); each contributes --transitions. A part `dataset:PATH` contributes an
+    /// existing dataset's transitions instead, repeated (and cut) to --transitions (D4RL's
+    /// Adroit `cloned`: a BC policy's rollouts and the demonstrations repeated). Overrides
+    /// --policy.
     #[arg(long, value_delimiter = ',')]
     mix: Vec<String>,
     /// Transitions per policy.
@@ -91,6 +94,16 @@ impl Episode {
         self.rew.len()
     }
 
+    /// Marks the last transition as a time-limit cut where it ends no episode, so that what is
+    /// appended after it starts an episode of its own (a no-op on an empty episode; the last
+    /// part's cut episode stays unmarked, read back as truncated).
+    fn end_episode(&mut self) {
+        let last = self.len().checked_sub(1);
+        if let Some(i) = last.filter(|i| !self.term[*i]) {
+            self.timeout[i] = true;
+        }
+    }
+
     /// Appends the first `n` transitions of `other`.
     fn extend(&mut self, other: &Episode, n: usize, dims: (usize, usize, usize, usize)) {
         let (o, a, q, v) = dims;
@@ -125,6 +138,79 @@ enum Policy {
     Actor(ActorPolicy),
     /// An Adroit task's DAPG expert.
     Dapg(DapgPolicy, DapgAction),
+}
+
+/// The prefix of a `--mix` part that names an existing dataset.
+const DATASET_PART: &str = "dataset:";
+
+/// The transitions of the dataset at `path` (for `spec`'s task: its dims; it must have
+/// next_observations and infos/qpos, infos/qvel, as collect's own files), repeated in order
+/// until `n` are taken (the last copy cut there, its cut episode read back as truncated).
+fn repeat_dataset(
+    path: &Path,
+    spec: &d3d_core::EnvSpec,
+    dims: (usize, usize, usize, usize),
+    n: usize,
+    bar: &ProgressBar,
+) -> Result<Episode> {
+    let flag = || format!("--mix {DATASET_PART}{}", path.display());
+    let (ds, _) = d3d_data::read_any(path).with_context(flag)?;
+    let (o, a, q, v) = dims;
+    anyhow::ensure!(
+        ds.obs_dim == o && ds.act_dim == a,
+        "{}: {}/{} obs/act dims, {} has {o}/{a}",
+        flag(),
+        ds.obs_dim,
+        ds.act_dim,
+        spec.id
+    );
+    anyhow::ensure!(!ds.is_empty(), "{}: no transitions", flag());
+    let next = ds
+        .next_observations
+        .clone()
+        .with_context(|| format!("{}: no next_observations", flag()))?;
+    let info = |key: &str, width: usize| -> Result<Vec<f64>> {
+        let arr = ds
+            .infos
+            .get(key)
+            .with_context(|| format!("{}: no infos/{key}", flag()))?;
+        anyhow::ensure!(
+            arr.row_len() == width,
+            "{}: infos/{key} has rows of {}, {} has {width}",
+            flag(),
+            arr.row_len(),
+            spec.id
+        );
+        match &arr.data {
+            ArrayData::F64(x) => Ok(x.clone()),
+            ArrayData::F32(x) => Ok(x.iter().map(|v| f64::from(*v)).collect()),
+            _ => anyhow::bail!("{}: infos/{key} is not a float array", flag()),
+        }
+    };
+    let one = Episode {
+        obs: ds.observations.clone(),
+        act: ds.actions.clone(),
+        rew: ds.rewards.clone(),
+        term: ds.terminals.clone(),
+        timeout: ds.timeouts.clone(),
+        next,
+        qpos: info("qpos", q)?,
+        qvel: info("qvel", v)?,
+        success: match ds.infos.get("success").map(|a| &a.data) {
+            Some(ArrayData::Bool(x)) => x.clone(),
+            _ => Vec::new(),
+        },
+        act_mean: Vec::new(),
+        act_log_std: Vec::new(),
+    };
+    let mut out = Episode::default();
+    while out.len() < n {
+        let take = one.len().min(n - out.len());
+        out.end_episode();
+        out.extend(&one, take, dims);
+        bar.inc(take as u64);
+    }
+    Ok(out)
 }
 
 /// Rolls `policy` out until `n` transitions are collected.
@@ -303,6 +389,15 @@ fn collect(args: &CollectArgs) -> Result<()> {
     let mut dims = (spec.obs_dim, spec.act_dim, 0, 0);
     for (j, name) in parts.iter().enumerate() {
         bar.set_message(format!("{} {name}", args.env));
+        if let Some(path) = name.strip_prefix(DATASET_PART) {
+            let st = probe.get_state();
+            dims = (spec.obs_dim, spec.act_dim, st.qpos.len(), st.qvel.len());
+            let part = repeat_dataset(Path::new(path), &spec, dims, args.transitions, &bar)?;
+            let n = part.len();
+            all.end_episode();
+            all.extend(&part, n, dims);
+            continue;
+        }
         let choice = d3d_algos::policies::resolve_policy(name, &args.env)
             .with_context(|| format!("--policy {name}"))?;
         let policy = match choice {
@@ -341,6 +436,8 @@ fn collect(args: &CollectArgs) -> Result<()> {
         let (part, d) = collect_one(args, &opts, &policy, args.seed + j as u64, &bar)?;
         dims = d;
         let n = part.len();
+        // the previous part's last episode, cut at --transitions, ends there, not in this part
+        all.end_episode();
         all.extend(&part, n, dims);
     }
     bar.finish_and_clear();

@@ -71,5 +71,11 @@ fn info(args: &InfoArgs) -> Result<()> {
     if let Some(s) = info.normalized_score {
         println!("normalized   {s:.2} (D4RL score of the mean return)");
     }
+    if let Some(r) = info.success_rate {
+        println!(
+            "success      {:.1}% of episodes (success on > 25 steps, pen 20)",
+            100.0 * r
+        );
+    }
     Ok(())
 }

@@ -538,3 +538,88 @@ fn dapg_policies_evaluate_and_collect() {
         &["--policy dapg", "Adroit"],
     );
 }
+
+/// `--mix ...,dataset:PATH`: an existing dataset's transitions, repeated and cut to
+/// --transitions, after the rolled-out part, whose cut last episode ends where the part does.
+#[test]
+fn a_mix_part_repeats_an_existing_dataset() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = |n: &str| dir.path().join(n).display().to_string();
+    let collect = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "collect",
+            "--env",
+            "Hopper-v4",
+            "--envs",
+            "2",
+            "--threads",
+            "1",
+        ];
+        a.extend(extra);
+        a.extend(["--out", out]);
+        d3d(&a)
+    };
+    let src = path("src.hdf5");
+    let out = collect(&["--policy", "random", "--transitions", "30"], &src);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mixed = path("mix.hdf5");
+    let part = format!("random,dataset:{src}");
+    let out = collect(
+        &["--mix", &part, "--transitions", "70", "--seed", "3"],
+        &mixed,
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let read = |p: &str, key: &str| -> Vec<f32> {
+        hdf5::File::open(p)
+            .expect("open")
+            .dataset(key)
+            .expect(key)
+            .read_raw()
+            .expect("read")
+    };
+    let flags = |p: &str, key: &str| -> Vec<bool> {
+        hdf5::File::open(p)
+            .expect("open")
+            .dataset(key)
+            .expect(key)
+            .read_raw()
+            .expect("read")
+    };
+    let (a, m) = (read(&src, "observations"), read(&mixed, "observations"));
+    assert_eq!(m.len(), 140 * 11);
+    // rows 70.. are the source twice over, then its first 10 rows
+    for k in 0..70 {
+        let s = k % 30;
+        assert_eq!(
+            &m[(70 + k) * 11..(71 + k) * 11],
+            &a[s * 11..(s + 1) * 11],
+            "row {k}"
+        );
+    }
+    let (t, term) = (flags(&mixed, "timeouts"), flags(&mixed, "terminals"));
+    for end in [69, 99, 129] {
+        assert!(t[end] || term[end], "an episode ends at row {end}");
+    }
+    let bad = path("bad.hdf5");
+    let out = d3d(&[
+        "collect",
+        "--env",
+        "Walker2d-v4",
+        "--mix",
+        &format!("dataset:{src}"),
+        "--transitions",
+        "10",
+        "--out",
+        &bad,
+    ]);
+    assert_bad_input(&out, &["--mix dataset:", "obs/act dims"]);
+    assert!(!Path::new(&bad).exists());
+}

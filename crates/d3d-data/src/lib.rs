@@ -165,6 +165,33 @@ pub struct DatasetInfo {
     /// D4RL normalized score of `return_mean` for the given env (d4rl/infos.py references).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub normalized_score: Option<f64>,
+    /// Where the file has `infos/success` (Adroit): the share of episodes with success on
+    /// more than 25 steps (pen: 20), DAPG's and D4RL's criterion; the task is `env_id`, else
+    /// the file's `metadata/env`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_rate: Option<f64>,
+}
+
+/// The per-episode success rate of `ds` ([`DatasetInfo::success_rate`]).
+fn success_rate(ds: &Dataset, env_id: Option<&str>) -> Option<f64> {
+    let d3d_core::dataset::ArrayData::Bool(flags) = &ds.infos.get("success")?.data else {
+        return None;
+    };
+    if flags.len() != ds.len() {
+        return None;
+    }
+    let env = match (env_id, ds.metadata.get("env")) {
+        (Some(id), _) => id.to_string(),
+        (None, Some(d3d_core::dataset::MetaValue::Str(id))) => id.clone(),
+        _ => String::new(),
+    };
+    let min = d3d_core::scores::success_min_steps(&env);
+    let episodes = ds.episodes();
+    let won = episodes
+        .iter()
+        .filter(|e| flags[e.start..e.end].iter().filter(|x| **x).count() > min)
+        .count();
+    (!episodes.is_empty()).then(|| won as f64 / episodes.len() as f64)
 }
 
 /// Reads `path` (any format) and summarizes it; with `env_id`, also the D4RL normalized score
@@ -186,6 +213,7 @@ pub fn info(path: impl AsRef<Path>, env_id: Option<&str>) -> Result<DatasetInfo,
     Ok(DatasetInfo {
         format,
         normalized_score: normalized(s.return_mean)?,
+        success_rate: success_rate(&dataset, env_id),
         stats: s,
     })
 }
