@@ -135,7 +135,8 @@ pub struct CoarseConfig {
 impl Preset {
     /// The preset's configuration for `env`.
     ///
-    /// `cpu`: H = 32, C = 8, U-Net dim 32 with mults (1, 2) (two levels: 8 residual blocks
+    /// `cpu`: H = 32 (the Adroit tasks: the paper's 20 for pen, 40 for the others), C = 8, U-Net
+    /// dim 32 with mults (1, 2) (two levels: 8 residual blocks
     /// instead of 12; 270k + 72k parameters at Hopper's dims), K = 100, inverse dynamics 256
     /// hidden, batch 32, gradient-norm clip 1.0 (guards the first steps), EMA from step 2000,
     /// 150k steps. Sampling: DDIM (η = 0) in 5 steps, each plan after an episode's first
@@ -179,15 +180,17 @@ impl Preset {
             seed: 0,
             coarse: None,
         };
+        // the paper's Adroit horizons (Table II): pen 20, the other hand tasks 40
+        let adroit = if env.starts_with("AdroitHandPen") {
+            Some(20)
+        } else if env.starts_with("AdroitHand") {
+            Some(40)
+        } else {
+            None
+        };
         match self {
             Preset::Paper => {
-                let horizon = if env.starts_with("AdroitHandPen") {
-                    20
-                } else if env.starts_with("AdroitHand") {
-                    40
-                } else {
-                    100
-                };
+                let horizon = adroit.unwrap_or(100);
                 D3dConfig {
                     horizon,
                     history: 20.min(horizon / 2),
@@ -195,7 +198,7 @@ impl Preset {
                 }
             }
             Preset::Cpu => D3dConfig {
-                horizon: 32,
+                horizon: adroit.unwrap_or(32),
                 history: 8,
                 diffusion_steps: 100,
                 unet: UnetConfig {

@@ -11,9 +11,10 @@ pub enum Preset {
     /// dim 128 mults (1, 4, 8), ω = 1.2, α = 0.5, C = 20 (10 for pen, where C = 20 would leave
     /// no state to plan), 2e6 steps, inverse dynamics 1024 hidden; DDPM over all K steps.
     Paper,
-    /// A CPU-sized model: H = 32, C = 8, dim 32 mults (1, 2), K = 100 sampled by DDIM in 5
-    /// steps, warm-started from the previous plan at k0 = 29 (cold: an episode's first plan),
-    /// 150k steps (the reasons and measurements are at `Preset::config`).
+    /// A CPU-sized model: H = 32 (Adroit: pen 20, the others 40), C = 8, dim 32 mults (1, 2),
+    /// K = 100 sampled by DDIM in 5 steps, warm-started from the previous plan at k0 = 29
+    /// (cold: an episode's first plan), 150k steps (the reasons and measurements are at
+    /// `Preset::config`).
     Cpu,
     /// Seconds-long runs for tests: H = 8, C = 2, dim 8, K = 10.
     Tiny,

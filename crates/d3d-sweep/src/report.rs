@@ -54,6 +54,10 @@ pub(crate) struct Point {
     pub(crate) ci95: Option<f64>,
     /// Each done seed's mean, in seed order.
     pub(crate) per_seed: Vec<f64>,
+    /// Adroit: the mean over the done seeds of the share of episodes with success on more than
+    /// 25 steps (pen 20; results written before that key: the share that ended in success).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) success: Option<f64>,
 }
 
 pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
@@ -123,11 +127,18 @@ pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
                                     (Some(m.mean), Some(m.ci95))
                                 }
                             };
+                            let rates: Option<Vec<f64>> = settings
+                                .iter()
+                                .map(|s| s.episode_success_rate.or(s.success_rate))
+                                .collect();
                             Point {
                                 drop_rate: rate,
                                 mean: mean.filter(|m| m.is_finite()),
                                 ci95: ci95.filter(|c| c.is_finite()),
                                 per_seed,
+                                success: rates
+                                    .filter(|r| !r.is_empty())
+                                    .map(|r| r.iter().sum::<f64>() / r.len() as f64),
                             }
                         })
                         .collect();
@@ -241,6 +252,23 @@ pub(crate) fn markdown(r: &Report) -> String {
         if t.methods.iter().any(|m| m.seeds_done > 1) {
             s += &per_seed_table(r, t);
         }
+        if t.methods
+            .iter()
+            .any(|m| m.points.iter().any(|p| p.success.is_some()))
+        {
+            s += "\nSuccess rate (episodes with the task's success flag on more than 25 steps, \
+                  pen 20; mean over the done seeds):\n\n";
+            s += &table_header(&r.drop_rates, "seeds");
+            for m in &t.methods {
+                s += &format!("| {} |", m.method);
+                for p in &m.points {
+                    s += &p
+                        .success
+                        .map_or(" – |".into(), |x| format!(" {:.0}% |", 100.0 * x));
+                }
+                s += &format!(" {}/{} |\n", m.seeds_done, m.seeds_total);
+            }
+        }
         if let Some(png) = t.figures.iter().find(|f| f.ends_with(".png")) {
             s += &format!("\n![{title}]({png})\n");
         }
@@ -283,4 +311,56 @@ pub(crate) fn per_seed_table(r: &Report, t: &ResultTable) -> String {
         s += &format!(" {} |\n", seeds.join(", "));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table(success: Option<f64>) -> Report {
+        Report {
+            config: "s.toml".into(),
+            drop_rates: vec![0.0, 0.5],
+            episodes: 10,
+            eval_seed: 0,
+            tables: vec![ResultTable {
+                env: "AdroitHandPen-v2".into(),
+                dataset: Some("expert".into()),
+                score: "normalized",
+                figures: Vec::new(),
+                methods: vec![MethodRow {
+                    method: "BC".into(),
+                    label: "BC".into(),
+                    algo: Algo::Bc,
+                    estimation: "hold",
+                    seeds_done: 1,
+                    seeds_total: 1,
+                    ci: "episodes",
+                    seeds: vec![Some(0)],
+                    points: [0.0, 0.5]
+                        .iter()
+                        .map(|&rate| Point {
+                            drop_rate: rate,
+                            mean: Some(50.0),
+                            ci95: Some(5.0),
+                            per_seed: vec![50.0],
+                            success,
+                        })
+                        .collect(),
+                }],
+            }],
+        }
+    }
+
+    /// Adroit tables get a success-rate table beside the scores; others do not.
+    #[test]
+    fn success_rates_get_their_own_table() {
+        let md = markdown(&table(Some(0.8)));
+        assert!(md.contains("Success rate"), "{md}");
+        assert!(md.contains("| BC | 80% | 80% | 1/1 |"), "{md}");
+        let md = markdown(&table(None));
+        assert!(!md.contains("Success rate"), "{md}");
+        let json = serde_json::to_string(&table(None)).expect("json");
+        assert!(!json.contains("success"), "{json}");
+    }
 }
