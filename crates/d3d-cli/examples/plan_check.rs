@@ -32,7 +32,8 @@ fn main() -> anyhow::Result<()> {
     if let Some(w) = args.get(5) {
         model.cfg.sampler.guidance = d3d_nn::diffusion::Guidance::Cfg { w: w.parse()? };
     }
-    let h = model.cfg.horizon;
+    // the whole plan the agent sees (with a coarse level: interpolated past the fine plan)
+    let h = model.cfg.plan_length();
     let c = match std::env::var("PLAN_CHECK_HISTORY") {
         Ok(v) => v.parse::<usize>()?.clamp(1, model.cfg.history),
         Err(_) => model.cfg.history,

@@ -321,9 +321,8 @@ fn config_model(
     device: tch::Device,
 ) -> Result<d3d_nn::d3d::D3dModel> {
     use d3d_core::sequence::Normalizer;
-    let env = cfg.env.clone();
     let meta = d3d_nn::d3d::ModelMeta {
-        env: env.into(),
+        env: cfg.env.clone(),
         obs_dim: obs,
         act_dim: act,
         normalizer: Normalizer::Gaussian {

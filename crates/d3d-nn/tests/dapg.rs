@@ -103,7 +103,9 @@ fn sampled_actions_have_the_policys_mean_and_std() {
     let a = agent
         .act(&[Some(obs.clone()), None], &[0.0; 2], &[true; 2])
         .expect("act");
-    agent.reset(&[7], &[obs.clone()]).expect("reset");
+    agent
+        .reset(&[7], std::slice::from_ref(&obs))
+        .expect("reset");
     let b = agent
         .act(&[Some(obs.clone())], &[0.0], &[true])
         .expect("act");
@@ -111,7 +113,9 @@ fn sampled_actions_have_the_policys_mean_and_std() {
     assert_ne!(a[0], a[1]);
     assert!(a.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
     let mut mean_agent = DapgAgent::new(p.clone(), DapgAction::Mean, vec![-1.0; 28], vec![1.0; 28]);
-    mean_agent.reset(&[0], &[obs.clone()]).expect("reset");
+    mean_agent
+        .reset(&[0], std::slice::from_ref(&obs))
+        .expect("reset");
     let m = mean_agent
         .act(&[Some(obs.clone())], &[0.0], &[true])
         .expect("act");
@@ -132,7 +136,7 @@ fn bad_files_name_the_problem() {
         std::fs::write(&p, v.to_string()).expect("write");
         p
     };
-    let err = |p: &Path| DapgPolicy::load(p).err().expect("an error").to_string();
+    let err = |p: &Path| DapgPolicy::load(p).expect_err("an error").to_string();
     let mut wrong_dim = json.clone();
     wrong_dim["obs_dim"] = 40.into();
     assert!(
