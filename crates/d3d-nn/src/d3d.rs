@@ -83,6 +83,11 @@ pub struct D3dConfig {
     /// the other planned states (DD: 1; DiffuserLite: 10; a config without the key is 1).
     #[serde(default = "one")]
     pub next_state_weight: f64,
+    /// Std of Gaussian noise added to the (normalized) s_{t+1} the inverse dynamics trains on,
+    /// so that it learns to act on next states as far off as the planner's (DD: 0, exact
+    /// dataset pairs; a config without the key is 0).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub inverse_noise: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
     pub grad_clip: Option<f64>,
     /// EMA decay of the evaluation copy (DD: 0.995).
@@ -109,6 +114,10 @@ pub struct D3dConfig {
 
 fn one() -> f64 {
     1.0
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// The coarse level of a two-level planner (DiffuserLite's plan refinement, one coarse level).
@@ -169,6 +178,7 @@ impl Preset {
             batch_size: 32,
             start_share: 0.0,
             next_state_weight: 1.0,
+            inverse_noise: 0.0,
             grad_clip: None,
             ema_decay: 0.995,
             ema_every: 10,
@@ -296,6 +306,12 @@ impl D3dConfig {
             return bad(format!(
                 "next_state_weight {} must be a positive number",
                 self.next_state_weight
+            ));
+        }
+        if !(self.inverse_noise.is_finite() && self.inverse_noise >= 0.0) {
+            return bad(format!(
+                "inverse_noise {} must be a number ≥ 0",
+                self.inverse_noise
             ));
         }
         if !(0.0..=1.0).contains(&self.start_share) {
@@ -697,7 +713,13 @@ impl D3dModel {
                 ))
             }
         };
-        let inverse = self.inv.loss(&b.s, &b.s_next, &b.a);
+        // drawn after the diffusion terms, so their noise is that of a run without it
+        let inverse = if self.cfg.inverse_noise > 0.0 {
+            let noised = &b.s_next + b.s_next.randn_like() * self.cfg.inverse_noise;
+            self.inv.loss(&b.s, &noised, &b.a)
+        } else {
+            self.inv.loss(&b.s, &b.s_next, &b.a)
+        };
         let loss = match &coarse {
             Some(c) => (&diffusion + c + &inverse) * 0.5,
             None => (&diffusion + &inverse) * 0.5,

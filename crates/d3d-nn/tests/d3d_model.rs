@@ -689,3 +689,34 @@ fn two_level_planner_resumes_and_validates() {
         "coarse.stride",
     );
 }
+
+/// `inverse_noise`: f_φ trains on noised next states; the diffusion terms draw the same noise
+/// as without it, the inverse loss differs, and a negative value is refused.
+#[test]
+fn inverse_noise_noises_only_the_inverse_dynamics_pairs() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(4, 5);
+    let step = |noise: f64| {
+        let mut cfg = tiny("Toy-v0");
+        cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+        cfg.sampler.clip_denoised = false;
+        cfg.inverse_noise = noise;
+        let meta = D3dModel::fit_meta(&ds, &cfg);
+        let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
+        let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let batch = data.sample(&mut rng, cfg.batch_size, cfg.history);
+        tch::manual_seed(3);
+        model.train_step(&batch).expect("step")
+    };
+    let (plain, noised) = (step(0.0), step(0.5));
+    assert_eq!(plain.diffusion, noised.diffusion);
+    assert_ne!(plain.inverse, noised.inverse);
+    let mut c = tiny("Toy-v0");
+    c.inverse_noise = -0.1;
+    let e = c.validate().expect_err("negative").to_string();
+    assert!(e.contains("inverse_noise"), "{e}");
+    assert!(!toml::to_string(&tiny("Toy-v0"))
+        .expect("toml")
+        .contains("inverse_noise"));
+}
