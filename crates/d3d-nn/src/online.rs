@@ -169,8 +169,10 @@ pub fn train_td3<E: Env>(
     std::fs::create_dir_all(&state_dir).map_err(|e| run_err(&state_dir, e))?;
     // one writer per run folder, for the whole run
     let _lock = crate::run::lock_run(dir)?;
-    // a resume state a kill cut short is finished (or dropped) before it is read
+    // a resume state a kill cut short is finished (or dropped) before it is read, and the
+    // temp files of a killed policy save are removed
     crate::checkpoint::recover(&state_dir)?;
+    d3d_core::fsx::remove_stale_temps(dir).map_err(|e| run_err(dir, e))?;
     let config_path = dir.join("config.toml");
     let metrics = dir.join("metrics.jsonl");
     let ckpts = dir.join("checkpoints.jsonl");
