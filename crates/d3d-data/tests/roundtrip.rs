@@ -137,6 +137,8 @@ fn info_reports_the_documented_keys() {
         "return_std",
         "return_min",
         "return_max",
+        // the sample has infos/success: its episodes have 1 success step each, none > 25
+        "success_rate",
     ];
     let mut sorted = keys.clone();
     sorted.sort();
@@ -147,6 +149,7 @@ fn info_reports_the_documented_keys() {
     assert_eq!(plain["episodes"], 3);
     assert_eq!(plain["obs_dim"], 3);
     assert_eq!(plain["act_dim"], 2);
+    assert_eq!(plain["success_rate"], 0.0);
     // rewards i - 2.5: episode returns -4.5 ([0,3)), 2.0 ([3,5)), 6.0 ([5,7), unfinished).
     assert_eq!(plain["return_min"].as_f64().unwrap(), -4.5);
     assert_eq!(plain["return_max"].as_f64().unwrap(), 6.0);
@@ -159,7 +162,7 @@ fn info_reports_the_documented_keys() {
     let want = d3d_core::scores::normalized_score("Hopper-v4", s.return_mean).unwrap();
     assert_eq!(scored.normalized_score, Some(want));
     let v = serde_json::to_value(&scored).unwrap();
-    assert_eq!(v.as_object().unwrap().len(), 10);
+    assert_eq!(v.as_object().unwrap().len(), 11);
     assert_eq!(v["normalized_score"].as_f64().unwrap(), want);
 
     let e = info(&path, Some("CartPole-v1")).unwrap_err();
