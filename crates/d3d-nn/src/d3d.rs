@@ -145,8 +145,8 @@ impl Preset {
     /// The preset's configuration for `env`.
     ///
     /// `cpu`: H = 32 (the Adroit tasks: the paper's 20 for pen, 40 for the others), C = 8, U-Net
-    /// dim 32 with mults (1, 2) (two levels: 8 residual blocks
-    /// instead of 12; 270k + 72k parameters at Hopper's dims), K = 100, inverse dynamics 256
+    /// dim 32 with mults (1, 2) (two levels: 8 residual blocks instead of 12; 270k + 72k
+    /// parameters at Hopper's dims), K = 100, inverse dynamics 256
     /// hidden, batch 32, gradient-norm clip 1.0 (guards the first steps), EMA from step 2000,
     /// 150k steps. Sampling: DDIM (η = 0) in 5 steps, each plan after an episode's first
     /// warm-started from the previous plan noised to k0 = 29 (DD App. E). Why: one decision
