@@ -27,6 +27,20 @@ fn assert_bad_input(out: &Output, needles: &[&str]) {
     }
 }
 
+/// Asserts a successful run, showing its stderr otherwise.
+fn assert_ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A JSON file a run wrote.
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("read")).expect("json")
+}
+
 fn write(dir: &Path, name: &str, text: &str) -> String {
     let p = dir.join(name);
     std::fs::write(&p, text).expect("write");
@@ -47,11 +61,7 @@ fn replay_prints_obs_then_one_line_per_action() {
     let body = serde_json::json!({"qpos": qpos, "qvel": qvel, "actions": actions});
     let f = write(dir.path(), "in.json", &body.to_string());
     let out = d3d(&["replay", "--env", "Hopper-v4", "--input", &f]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).expect("json line"))
@@ -124,13 +134,8 @@ fn rollout_under_drops_writes_summary_json() {
         "--json",
         json.to_str().expect("path"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_ok(&out);
+    let v = read_json(&json);
     let results = v["results"].as_array().expect("results");
     assert_eq!(results.len(), 2);
     assert_eq!(results[0]["drop_fraction"], 0.0);
@@ -303,11 +308,7 @@ fn plot_writes_png_and_svg_and_rejects_bad_input() {
         "--json",
         res.to_str().expect("path"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let png = dir.path().join("f.png");
     let svg = dir.path().join("f.svg");
     let out = d3d(&[
@@ -318,11 +319,7 @@ fn plot_writes_png_and_svg_and_rejects_bad_input() {
         "--out",
         svg.to_str().expect("path"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let bytes = std::fs::read(&png).expect("png");
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
     let text = std::fs::read_to_string(&svg).expect("svg");
@@ -425,13 +422,8 @@ fn sizes_are_bounded_and_many_episodes_run_in_turns() {
     a.extend(env);
     a.extend(["--episodes", "300", "--json", json.to_str().expect("path")]);
     let out = d3d(&a);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_ok(&out);
+    let r = read_json(&json);
     let eps = r["results"][0]["episodes"].as_array().expect("episodes");
     assert_eq!(eps.len(), 300);
     let seeds: Vec<u64> = eps.iter().filter_map(|e| e["seed"].as_u64()).collect();
@@ -459,13 +451,8 @@ fn dapg_policies_evaluate_and_collect() {
         "--json",
         json.to_str().expect("utf-8"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("read")).expect("json");
+    assert_ok(&out);
+    let r = read_json(&json);
     assert_eq!(r["algo"], "dapg");
     let setting = &r["results"][0];
     assert_eq!(setting["episode_success_rate"], 1.0, "{setting}");
@@ -492,11 +479,7 @@ fn dapg_policies_evaluate_and_collect() {
         "--out",
         data.to_str().expect("utf-8"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let f = hdf5::File::open(&data).expect("open");
     let mean: Vec<f32> = f
         .dataset("infos/action_mean")
@@ -561,22 +544,14 @@ fn a_mix_part_repeats_an_existing_dataset() {
     };
     let src = path("src.hdf5");
     let out = collect(&["--policy", "random", "--transitions", "30"], &src);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let mixed = path("mix.hdf5");
     let part = format!("random,dataset:{src}");
     let out = collect(
         &["--mix", &part, "--transitions", "70", "--seed", "3"],
         &mixed,
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_ok(&out);
     let read = |p: &str, key: &str| -> Vec<f32> {
         hdf5::File::open(p)
             .expect("open")
