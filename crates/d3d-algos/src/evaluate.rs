@@ -144,24 +144,12 @@ impl LoadedAgent {
         })
     }
 
-    /// A DAPG expert of an Adroit task (a JSON export, `policies/adroit-dapg/`), acting with
-    /// its mean or sampled action clipped to `env`'s bounds; it holds the last received
-    /// observation at a dropped frame.
+    /// A DAPG expert of an Adroit task (a JSON export, `policies/adroit-dapg/`) for `env`,
+    /// acting with its mean or sampled action clipped to the env's bounds; it holds the last
+    /// received observation at a dropped frame. [`EnvBinding::new`] checks its dims.
     pub fn dapg(path: &Path, action: DapgAction, env: &str) -> Result<Self> {
         let policy =
             DapgPolicy::load(path).context_with(|| format!("--policy {}", path.display()))?;
-        let spec = d3d_mujoco::make(env, &EnvOptions::default())?
-            .spec()
-            .clone();
-        crate::ensure!(
-            (policy.obs_dim, policy.act_dim) == (spec.obs_dim, spec.act_dim),
-            "--policy {}: a DAPG policy of {}/{} obs/act dims, {env} has {}/{}",
-            path.display(),
-            policy.obs_dim,
-            policy.act_dim,
-            spec.obs_dim,
-            spec.act_dim
-        );
         let mut extra = BTreeMap::new();
         extra.insert("policy".into(), path.display().to_string().into());
         let how = match action {
@@ -178,12 +166,7 @@ impl LoadedAgent {
             use_contact_forces: None,
             summary: format!("DAPG policy {} ({how} action)", path.display()),
             extra,
-            agent: Box::new(Hold::new(DapgAgent::new(
-                policy,
-                action,
-                spec.action_low,
-                spec.action_high,
-            ))),
+            agent: Box::new(Dapg(HoldLast::new(DapgAgent::new(policy, action)))),
         })
     }
 
@@ -202,6 +185,19 @@ impl LoadedAgent {
             extra,
             agent: Box::new(RandomPlaceholder),
         }
+    }
+}
+
+/// A DAPG agent that holds the last received observation and clips to the env's bounds.
+struct Dapg(HoldLast<DapgAgent>);
+
+impl EvalAgent for Dapg {
+    fn set_action_bounds(&mut self, low: &[f32], high: &[f32]) {
+        self.0.inner.action_bounds = Some((low.to_vec(), high.to_vec()));
+    }
+
+    fn setting(&mut self, _estimation: Estimation, _seed: u64) -> Result<&mut dyn Agent> {
+        Ok(&mut self.0)
     }
 }
 

@@ -22,7 +22,7 @@ use d3d_algos::policies::PolicyChoice;
 use d3d_core::dataset::{Array, ArrayData, MetaValue};
 use d3d_core::{Dataset, Env};
 use d3d_mujoco::{EnvOptions, MujocoTask};
-use d3d_nn::dapg::{DapgAction, DapgPolicy};
+use d3d_nn::dapg::{self, DapgAction, DapgPolicy};
 use d3d_nn::policy::ActorPolicy;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
@@ -257,17 +257,11 @@ fn collect_one(
                     .iter()
                     .zip(rngs.iter_mut())
                     .map(|(m, r)| {
-                        m.iter()
-                            .zip(p.log_std())
-                            .zip(spec.action_low.iter().zip(&spec.action_high))
-                            .map(|((m, l), (lo, hi))| {
-                                let x = match how {
-                                    DapgAction::Mean => *m,
-                                    DapgAction::Sample => m + l.exp() * normal.sample(&mut *r),
-                                };
-                                (x as f32).clamp(*lo, *hi)
-                            })
-                            .collect()
+                        let a = match how {
+                            DapgAction::Mean => m.clone(),
+                            DapgAction::Sample => p.noised(m, r),
+                        };
+                        dapg::clipped(&a, &spec.action_low, &spec.action_high)
                     })
                     .collect()
             }

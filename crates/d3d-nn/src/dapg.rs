@@ -204,18 +204,30 @@ impl DapgPolicy {
         &self.log_std
     }
 
-    /// A sampled action for one observation: mean + exp(log_std) · ε, ε ~ N(0, I) from `rng`.
-    pub fn sample(&self, obs: &[f64], rng: &mut ChaCha8Rng) -> Result<Vec<f64>, EnvError> {
-        let mean = self.mean(obs)?;
-        Ok(mean
-            .iter()
+    /// The sampled action of a mean: mean + exp(log_std) · ε, ε ~ N(0, I) from `rng`.
+    pub fn noised(&self, mean: &[f64], rng: &mut ChaCha8Rng) -> Vec<f64> {
+        mean.iter()
             .zip(&self.log_std)
             .map(|(m, l)| {
                 let e: f64 = StandardNormal.sample(rng);
                 m + l.exp() * e
             })
-            .collect())
+            .collect()
     }
+
+    /// A sampled action for one observation ([`DapgPolicy::noised`] of its mean).
+    pub fn sample(&self, obs: &[f64], rng: &mut ChaCha8Rng) -> Result<Vec<f64>, EnvError> {
+        Ok(self.noised(&self.mean(obs)?, rng))
+    }
+}
+
+/// `action` as the env takes it: f32, each dimension clipped to [low, high].
+pub fn clipped(action: &[f64], low: &[f32], high: &[f32]) -> Vec<f32> {
+    action
+        .iter()
+        .zip(low.iter().zip(high))
+        .map(|(x, (l, h))| (*x as f32).clamp(*l, *h))
+        .collect()
 }
 
 /// A weight array as a flat one: shape [out · in].
@@ -226,21 +238,23 @@ fn flat(a: &Array) -> Array {
     }
 }
 
-/// A DAPG policy as a batched [`Agent`]: mean or sampled actions, clipped to `bounds`.
+/// A DAPG policy as a batched [`Agent`]: mean or sampled actions, clipped to the env's bounds
+/// once they are set.
 pub struct DapgAgent {
     pub policy: DapgPolicy,
     pub action: DapgAction,
-    bounds: (Vec<f32>, Vec<f32>),
+    /// Clip actions to these (the env's), when set.
+    pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
     rngs: Vec<ChaCha8Rng>,
 }
 
 impl DapgAgent {
-    /// `policy` acting with `action`, its actions clipped to [low, high].
-    pub fn new(policy: DapgPolicy, action: DapgAction, low: Vec<f32>, high: Vec<f32>) -> Self {
+    /// `policy` acting with `action`.
+    pub fn new(policy: DapgPolicy, action: DapgAction) -> Self {
         Self {
             policy,
             action,
-            bounds: (low, high),
+            action_bounds: None,
             rngs: Vec::new(),
         }
     }
@@ -262,7 +276,6 @@ impl DapgAgent {
                 self.rngs.len()
             )));
         }
-        let (low, high) = &self.bounds;
         obs.iter()
             .enumerate()
             .map(|(i, o)| {
@@ -270,10 +283,10 @@ impl DapgAgent {
                     DapgAction::Mean => self.policy.mean(o)?,
                     DapgAction::Sample => self.policy.sample(o, &mut self.rngs[i])?,
                 };
-                Ok(a.iter()
-                    .zip(low.iter().zip(high))
-                    .map(|(x, (l, h))| (*x as f32).clamp(*l, *h))
-                    .collect())
+                Ok(match &self.action_bounds {
+                    Some((low, high)) => clipped(&a, low, high),
+                    None => a.iter().map(|x| *x as f32).collect(),
+                })
             })
             .collect()
     }

@@ -96,7 +96,9 @@ fn sampled_actions_have_the_policys_mean_and_std() {
         );
     }
     // the agent clips to the bounds and seeds each env's noise from its episode seed
-    let mut agent = DapgAgent::new(p.clone(), DapgAction::Sample, vec![-1.0; 28], vec![1.0; 28]);
+    let bounds = Some((vec![-1.0; 28], vec![1.0; 28]));
+    let mut agent = DapgAgent::new(p.clone(), DapgAction::Sample);
+    agent.action_bounds = bounds.clone();
     agent
         .reset(&[7, 8], &[obs.clone(), obs.clone()])
         .expect("reset");
@@ -112,7 +114,8 @@ fn sampled_actions_have_the_policys_mean_and_std() {
     assert_eq!(a[0], b[0], "env 0's noise depends on its seed only");
     assert_ne!(a[0], a[1]);
     assert!(a.iter().flatten().all(|x| (-1.0..=1.0).contains(x)));
-    let mut mean_agent = DapgAgent::new(p.clone(), DapgAction::Mean, vec![-1.0; 28], vec![1.0; 28]);
+    let mut mean_agent = DapgAgent::new(p.clone(), DapgAction::Mean);
+    mean_agent.action_bounds = bounds;
     mean_agent
         .reset(&[0], std::slice::from_ref(&obs))
         .expect("reset");
