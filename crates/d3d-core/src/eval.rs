@@ -83,7 +83,7 @@ pub struct EpisodeResult {
     /// Adroit: success at the last step, where the task defines it.
     pub success: Option<bool>,
     /// Adroit: steps on which the task reported success (DAPG's and D4RL's per-episode
-    /// criterion counts them, [`crate::scores::success_min_steps`]).
+    /// criterion counts them, [`crate::scores::episode_succeeded`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub success_steps: Option<usize>,
     /// Mean absolute error of the substituted states against the true ones, over the dropped
@@ -402,8 +402,8 @@ pub struct SettingResult {
     pub substitution_mae: Option<f64>,
     /// Adroit: fraction of episodes that ended in success.
     pub success_rate: Option<f64>,
-    /// Adroit: fraction of episodes with success on more than
-    /// [`crate::scores::success_min_steps`] steps (DAPG's and D4RL's criterion).
+    /// Adroit: fraction of episodes that succeeded by DAPG's and D4RL's criterion (success on
+    /// more than 25 steps, pen 20: [`crate::scores::episode_succeeded`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episode_success_rate: Option<f64>,
     pub episodes: Vec<EpisodeResult>,
@@ -427,11 +427,19 @@ impl SettingResult {
         let dropped: usize = episodes.iter().map(|e| e.drops.dropped).sum();
         let maes: Vec<f64> = episodes.iter().filter_map(|e| e.substitution_mae).collect();
         let successes: Option<Vec<bool>> = episodes.iter().map(|e| e.success).collect();
-        let min_steps = crate::scores::success_min_steps(env_id);
         let long_successes: Option<Vec<bool>> = episodes
             .iter()
-            .map(|e| e.success_steps.map(|n| n > min_steps))
+            .map(|e| {
+                e.success_steps
+                    .map(|n| crate::scores::episode_succeeded(env_id, n))
+            })
             .collect();
+        // the share of true flags, where every episode has one
+        let share = |flags: Option<Vec<bool>>| {
+            flags
+                .filter(|s| !s.is_empty())
+                .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64)
+        };
         Self {
             drop_rate,
             estimation,
@@ -447,12 +455,8 @@ impl SettingResult {
                 .unwrap_or(0),
             substitution_mae: (!maes.is_empty())
                 .then(|| maes.iter().sum::<f64>() / maes.len() as f64),
-            success_rate: successes
-                .filter(|s| !s.is_empty())
-                .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
-            episode_success_rate: long_successes
-                .filter(|s| !s.is_empty())
-                .map(|s| s.iter().filter(|x| **x).count() as f64 / s.len() as f64),
+            success_rate: share(successes),
+            episode_success_rate: share(long_successes),
             returns,
             episodes,
         }

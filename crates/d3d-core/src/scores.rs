@@ -92,15 +92,15 @@ pub fn normalized_score(id: &str, episode_return: f64) -> Option<f64> {
     score_ref(id).map(|r| 100.0 * (episode_return - r.min) / (r.max - r.min))
 }
 
-/// DAPG's and D4RL's per-episode success criterion on the Adroit tasks: an episode succeeds when
-/// the task reports success on more than this many steps (pen: 20 of its 100, the others 25 of
-/// 200).
-pub fn success_min_steps(env_id: &str) -> usize {
-    if env_id.starts_with("AdroitHandPen") {
+/// DAPG's and D4RL's per-episode success criterion on the Adroit tasks: an episode of `env_id`
+/// succeeds when the task reported success on more than 25 of its steps (pen: 20 of its 100).
+pub fn episode_succeeded(env_id: &str, success_steps: usize) -> bool {
+    let min = if env_id.starts_with("AdroitHandPen") {
         20
     } else {
         25
-    }
+    };
+    success_steps > min
 }
 
 #[cfg(test)]

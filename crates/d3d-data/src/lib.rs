@@ -185,11 +185,13 @@ fn success_rate(ds: &Dataset, env_id: Option<&str>) -> Option<f64> {
         (None, Some(d3d_core::dataset::MetaValue::Str(id))) => id.clone(),
         _ => String::new(),
     };
-    let min = d3d_core::scores::success_min_steps(&env);
     let episodes = ds.episodes();
     let won = episodes
         .iter()
-        .filter(|e| flags[e.start..e.end].iter().filter(|x| **x).count() > min)
+        .filter(|e| {
+            let steps = flags[e.start..e.end].iter().filter(|x| **x).count();
+            d3d_core::scores::episode_succeeded(&env, steps)
+        })
         .count();
     (!episodes.is_empty()).then(|| won as f64 / episodes.len() as f64)
 }
