@@ -674,15 +674,7 @@ impl D3dModel {
             // the fine plan's end point: the state `stride` steps after the current one
             Some(k) => {
                 let pos = &b.history - 1 + k.stride as i64;
-                let obs = b.states.size()[2];
-                let goal = b
-                    .states
-                    .gather(
-                        1,
-                        &pos.view([bsz, 1, 1]).expand([bsz, 1, obs], false),
-                        false,
-                    )
-                    .squeeze_dim(1);
+                let goal = states_at(&b.states, &pos.unsqueeze(1)).squeeze_dim(1);
                 inpaint.with_goal(&goal, &pos)?
             }
             None => inpaint,
@@ -780,10 +772,6 @@ impl D3dModel {
         let len = self.cfg.plan_length() as i64;
         let lengths = lengths.to_device(dev).to_kind(Kind::Int64);
         let cur = &lengths - 1;
-        let at = |x: &Tensor, pos: &Tensor| {
-            let m = pos.size()[1];
-            x.gather(1, &pos.unsqueeze(-1).expand([n, m, obs], false), false)
-        };
         if let Some(w) = warm {
             if w.size() != [n, len, obs] {
                 return Err(NnError::Invalid(format!(
@@ -795,9 +783,9 @@ impl D3dModel {
         // the coarse level, from the current state: tokens at cur, cur + stride, ...
         let steps = Tensor::arange(tokens, (Kind::Int64, dev)).unsqueeze(0) * stride;
         let coarse_pos = (cur.unsqueeze(1) + steps).clamp_max(len - 1);
-        let current = at(history, &cur.unsqueeze(1)).squeeze_dim(1);
+        let current = states_at(history, &cur.unsqueeze(1)).squeeze_dim(1);
         let first = Inpaint::first_state(&current, tokens)?;
-        let coarse_warm = warm.map(|w| at(w, &coarse_pos));
+        let coarse_warm = warm.map(|w| states_at(w, &coarse_pos));
         let coarse = self.sample_level(
             coarse_unet,
             &first,
@@ -825,13 +813,14 @@ impl D3dModel {
         let i0 = rel.floor().clamp_max((tokens - 2) as f64);
         let frac = (&rel - &i0).unsqueeze(-1);
         let i0 = i0.to_kind(Kind::Int64);
-        let interp = at(&coarse, &i0) * (1.0 - &frac) + at(&coarse, &(&i0 + 1)) * &frac;
+        let interp =
+            states_at(&coarse, &i0) * (1.0 - &frac) + states_at(&coarse, &(&i0 + 1)) * &frac;
         let fine_pos = Tensor::arange(len, (Kind::Int64, dev))
             .unsqueeze(0)
             .clamp_max(h - 1)
             .expand([n, len], false);
         let use_fine = pos.le_tensor(&goal_pos.unsqueeze(1).to_kind(Kind::Float));
-        Ok(at(&fine, &fine_pos).where_self(&use_fine.unsqueeze(-1), &interp))
+        Ok(states_at(&fine, &fine_pos).where_self(&use_fine.unsqueeze(-1), &interp))
     }
 
     /// One level's sampling with `unet` (EMA) under `inpaint`, guided as the config says.
@@ -916,6 +905,13 @@ impl D3dModel {
         }
         Ok(m)
     }
+}
+
+/// The states of each sequence at its own positions: x [B, H, obs], pos [B, M] int64 ->
+/// [B, M, obs] with row b, m = x[b, pos[b, m]].
+fn states_at(x: &Tensor, pos: &Tensor) -> Tensor {
+    let (b, m, obs) = (x.size()[0], pos.size()[1], x.size()[2]);
+    x.gather(1, &pos.unsqueeze(-1).expand([b, m, obs], false), false)
 }
 
 /// Reads and validates a run folder's `config.toml`.
