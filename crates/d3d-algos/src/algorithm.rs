@@ -26,6 +26,10 @@ pub enum Algo {
     /// Behaviour cloning (CORL's BC): an MLP actor fitted to the dataset's actions; its
     /// `policy.safetensors` is a policy file for `d3d eval --policy` / `d3d collect --policy`.
     Bc,
+    /// CQL (Kumar et al. 2020; CORL's defaults): conservative Q-learning on a SAC actor-critic;
+    /// its `policy.safetensors` is a policy file like BC's, seeing the last received
+    /// observation when a frame is dropped.
+    Cql,
     /// TD3 (Fujimoto et al. 2018), trained online (`d3d train-online td3`); its policy files
     /// are the frozen baseline and the data collector.
     Td3,
@@ -33,7 +37,14 @@ pub enum Algo {
 
 impl Algo {
     /// Every algorithm, in the order tables list them.
-    pub const ALL: [Algo; 5] = [Algo::D3d, Algo::Dt, Algo::Defog, Algo::Bc, Algo::Td3];
+    pub const ALL: [Algo; 6] = [
+        Algo::D3d,
+        Algo::Dt,
+        Algo::Defog,
+        Algo::Cql,
+        Algo::Bc,
+        Algo::Td3,
+    ];
 }
 
 /// How a new run's config is chosen: a config file, else a preset (`cpu` by default); `steps`
@@ -48,6 +59,7 @@ pub struct ConfigChoice<'a> {
 }
 
 /// One offline training run.
+#[derive(Clone)]
 pub struct TrainRequest<'a> {
     /// The task (its dims are the dataset's).
     pub spec: &'a EnvSpec,
@@ -64,6 +76,25 @@ pub struct TrainRequest<'a> {
     pub device: tch::Device,
     /// The command line that started the run (recorded in policy files).
     pub command: String,
+    /// Train on the dataset as an agent under these drops would have recorded it (the
+    /// paper's protocol for offline baselines, [`d3d_core::mask_dataset`]); DT, CQL and BC.
+    pub train_drop: Option<TrainDrop>,
+}
+
+/// Drops applied to an offline dataset before training: i.i.d. at `rate`, the pattern of
+/// episode k drawn from (`seed`, k).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainDrop {
+    pub rate: f64,
+    pub seed: u64,
+}
+
+impl TrainDrop {
+    /// The algorithms that take it: D3D trains on complete data by design (it fills dropped
+    /// frames itself at test time), DeFog masks its own batches, TD3 trains online.
+    pub fn takes(algo: Algo) -> bool {
+        matches!(algo, Algo::Dt | Algo::Cql | Algo::Bc)
+    }
 }
 
 /// What a progress display sees after every training step.

@@ -152,3 +152,43 @@ macro_rules! run_config_fields {
     };
 }
 pub(crate) use run_config_fields;
+
+/// The [`RunConfig`] of a config type with the [`run_config_fields`] fields, a preset
+/// constructor `preset(preset, env)`, a run-folder reader and a `validate` (BC, CQL, D3D).
+macro_rules! plain_run_config {
+    ($cfg:ty, $what:literal, $preset:expr, $read:path) => {
+        impl $crate::config::RunConfig for $cfg {
+            const WHAT: &'static str = $what;
+            $crate::config::run_config_fields!();
+            fn from_preset(preset: d3d_nn::Preset, env: &str, _tag: &str) -> Self {
+                ($preset)(preset, env)
+            }
+            fn read_run(dir: &std::path::Path) -> $crate::Result<Self> {
+                Ok($read(dir)?)
+            }
+            fn check(&self, _tag: &str) -> $crate::Result<()> {
+                Ok(self.validate()?)
+            }
+        }
+    };
+}
+pub(crate) use plain_run_config;
+
+/// An [`crate::Algorithm`]'s `check_config_file` and `run_has_config` for its config type.
+macro_rules! config_file_methods {
+    ($cfg:ty) => {
+        fn check_config_file(&self, env: &str, path: &std::path::Path) -> $crate::Result<()> {
+            $crate::config::read_config_file::<$cfg>(self.tag(), env, path).map(drop)
+        }
+
+        fn run_has_config(
+            &self,
+            env: &str,
+            dir: &std::path::Path,
+            choice: &$crate::algorithm::ConfigChoice,
+        ) -> $crate::Result<bool> {
+            $crate::config::same_config::<$cfg>(self.tag(), env, dir, choice)
+        }
+    };
+}
+pub(crate) use config_file_methods;

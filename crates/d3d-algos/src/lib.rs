@@ -40,11 +40,13 @@ pub enum AlgoError {
     /// Bad input; the message names the file or option.
     #[error("{0}")]
     Input(String),
-    /// `context: error` (what the error happened to, e.g. a flag or a file).
-    #[error("{context}: {source}")]
+    /// `context: error` (what the error happened to, e.g. a flag or a file). The inner error
+    /// is part of the message, not a `source`: an error chain printed in full (anyhow's
+    /// `{:#}`) would otherwise say it twice.
+    #[error("{context}: {error}")]
     Context {
         context: String,
-        source: Box<AlgoError>,
+        error: Box<AlgoError>,
     },
 }
 
@@ -78,7 +80,7 @@ impl<T, E: Into<AlgoError>> Context<T> for std::result::Result<T, E> {
     fn context_with<C: std::fmt::Display>(self, context: impl FnOnce() -> C) -> Result<T> {
         self.map_err(|e| AlgoError::Context {
             context: context().to_string(),
-            source: Box::new(e.into()),
+            error: Box::new(e.into()),
         })
     }
 }

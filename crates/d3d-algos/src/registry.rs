@@ -11,7 +11,7 @@ use std::path::Path;
 use d3d_core::Dataset;
 
 pub use crate::algorithm::{
-    Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary,
+    Algo, Algorithm, ConfigChoice, TrainDrop, TrainProgress, TrainRequest, TrainSummary,
 };
 use crate::{algos, AlgoError, Result};
 
@@ -23,11 +23,12 @@ impl Algo {
             Algo::Dt => &algos::dt::DT,
             Algo::Defog => &algos::dt::DEFOG,
             Algo::Bc => &algos::bc::BC,
+            Algo::Cql => &algos::cql::CQL,
             Algo::Td3 => &algos::td3::TD3,
         }
     }
 
-    /// The name as the papers write it (D3D, DT, DeFog, BC, TD3).
+    /// The name as the papers write it (D3D, DT, DeFog, CQL, BC, TD3).
     pub fn name(self) -> &'static str {
         self.get().name()
     }
@@ -65,8 +66,45 @@ pub fn train(
         a.name(),
         a.tag()
     );
-    check_dataset(req)?;
-    a.train(req, progress, warn)
+    let Some(drop) = req.train_drop else {
+        check_dataset(req)?;
+        return a.train(req, progress, warn);
+    };
+    crate::ensure!(
+        TrainDrop::takes(algo),
+        "--train-drop-rate: {} does not train on a masked dataset ({}); it is for {}",
+        a.name(),
+        match algo {
+            Algo::D3d => "D3D trains on complete data and fills dropped frames itself",
+            Algo::Defog => "DeFog drops the frames of its own batches",
+            _ => "it trains online",
+        },
+        Algo::ALL
+            .into_iter()
+            .filter(|x| TrainDrop::takes(*x))
+            .map(|x| x.name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let config = d3d_core::DropConfig {
+        model: d3d_core::DropModel::bernoulli(drop.rate),
+        seed: drop.seed,
+    };
+    let (masked, fraction) = d3d_core::mask_dataset(req.dataset, &config)
+        .map_err(|e| AlgoError::input(format!("--train-drop-rate: {e}")))?;
+    let masked_req = TrainRequest {
+        dataset: &masked,
+        ..req.clone()
+    };
+    check_dataset(&masked_req)?;
+    warn(&format!(
+        "training on {} with {:.1}% of its observations dropped (rate {}, seed {})",
+        req.dataset_path.display(),
+        100.0 * fraction,
+        drop.rate,
+        drop.seed
+    ));
+    a.train(&masked_req, progress, warn)
 }
 
 /// `dataset.json` of a run folder: the data it trains on, so a resume on other data is refused.
@@ -77,15 +115,18 @@ pub struct DatasetRecord {
     pub transitions: usize,
     pub obs_dim: usize,
     pub act_dim: usize,
-    /// FNV-1a over the observations, actions, rewards and episode ends.
+    /// FNV-1a over the observations, actions, rewards and episode ends (after the masking).
     pub fingerprint: String,
+    /// The drops the data were masked with before training (`--train-drop-rate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_drop: Option<TrainDrop>,
 }
 
 /// The file of [`DatasetRecord`] in a run folder.
 pub const DATASET_FILE: &str = "dataset.json";
 
 impl DatasetRecord {
-    pub fn of(path: &Path, ds: &Dataset) -> Self {
+    pub fn of(path: &Path, ds: &Dataset, train_drop: Option<TrainDrop>) -> Self {
         let mut h = crate::FNV_OFFSET;
         for x in ds.observations.iter().chain(&ds.actions).chain(&ds.rewards) {
             h = crate::fnv1a(h, &x.to_bits().to_le_bytes());
@@ -99,6 +140,7 @@ impl DatasetRecord {
             obs_dim: ds.obs_dim,
             act_dim: ds.act_dim,
             fingerprint: format!("{h:016x}"),
+            train_drop,
         }
     }
 }
@@ -113,13 +155,24 @@ fn check_dataset(req: &TrainRequest) -> Result<()> {
         return Ok(());
     }
     // one pass over the arrays, only where it is compared or recorded
-    let now = DatasetRecord::of(req.dataset_path, req.dataset);
+    let now = DatasetRecord::of(req.dataset_path, req.dataset, req.train_drop);
     if req.resume && file.is_file() {
         let text = std::fs::read_to_string(&file)
             .map_err(|e| AlgoError::input(format!("{}: cannot read: {e}", file.display())))?;
         let saved: DatasetRecord = serde_json::from_str(&text).map_err(|e| {
             AlgoError::input(format!("{}: not a dataset record: {e}", file.display()))
         })?;
+        let said = |d: Option<TrainDrop>| {
+            d.map_or("without --train-drop-rate".to_string(), |d| {
+                format!("with --train-drop-rate {} (seed {})", d.rate, d.seed)
+            })
+        };
+        crate::ensure!(
+            saved.train_drop == now.train_drop,
+            "--train-drop-rate: the run in --out {} was trained {}; resume it the same way",
+            req.out.display(),
+            said(saved.train_drop)
+        );
         crate::ensure!(
             saved.fingerprint == now.fingerprint,
             "--dataset {}: the run in --out {} was trained on {} ({} transitions), not on this \
@@ -242,7 +295,7 @@ mod tests {
         for (text, says) in [
             (
                 "algo = \"ppo\"\n",
-                "algo = \"ppo\" is none of d3d, dt, defog, bc, td3",
+                "algo = \"ppo\" is none of d3d, dt, defog, cql, bc, td3",
             ),
             ("algo = 3\n", "algo must be a string"),
             (

@@ -27,6 +27,88 @@ pub enum BenchCommand {
     /// Milliseconds per TD3 update (batch 256, 256-256 nets) on each libtorch thread count;
     /// `bench/torch_td3_step.py` times PyTorch on the same network.
     Td3(Td3BenchArgs),
+    /// Milliseconds per CQL update (CORL's 3×256 nets, 10 sampled actions) at each batch size
+    /// and libtorch thread count; `bench/torch_cql.py bench` times PyTorch on the same update.
+    Cql(CqlBenchArgs),
+}
+
+#[derive(Args)]
+pub struct CqlBenchArgs {
+    /// Gymnasium ID whose dims the networks take.
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    /// Comma-separated libtorch thread counts.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    threads: Vec<usize>,
+    /// Comma-separated batch sizes (the paper preset's 256, the cpu preset's 64).
+    #[arg(long, value_delimiter = ',', default_value = "256,64")]
+    batch: Vec<usize>,
+    /// Timed updates per row (after 5 warm-up updates).
+    #[arg(long, default_value_t = 30)]
+    iters: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn cql_bench(args: &CqlBenchArgs) -> Result<()> {
+    use d3d_nn::cql::{CqlBatch, CqlConfig, CqlModel};
+    anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
+    let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
+        .context("--env")?
+        .spec()
+        .clone();
+    let (o, a) = (spec.obs_dim, spec.act_dim);
+    let mut rows = Vec::new();
+    for &threads in &args.threads {
+        anyhow::ensure!(threads > 0, "--threads: must be at least 1");
+        d3d_nn::set_threads(threads).context("--threads")?;
+        for &batch in &args.batch {
+            anyhow::ensure!(batch > 0, "--batch: must be at least 1");
+            let cfg = CqlConfig {
+                batch_size: batch,
+                ..CqlConfig::preset(d3d_nn::Preset::Paper, &args.env)
+            };
+            let mut model = CqlModel::new(&cfg, o, a, &vec![0.0; o], &vec![1.0; o]);
+            let opts = (tch::Kind::Float, tch::Device::Cpu);
+            let (b, o, a) = (batch as i64, o as i64, a as i64);
+            let data = CqlBatch {
+                obs: tch::Tensor::randn([b, o], opts),
+                actions: tch::Tensor::rand([b, a], opts) * 2.0 - 1.0,
+                rewards: tch::Tensor::randn([b], opts),
+                next_obs: tch::Tensor::randn([b, o], opts),
+                dones: tch::Tensor::zeros([b], opts),
+            };
+            for _ in 0..5 {
+                model.update(&data);
+            }
+            let ms = time_ms(args.iters, || {
+                model.update(&data);
+                Ok(())
+            })?;
+            rows.push(serde_json::json!({ "threads": threads, "batch": batch, "update_ms": ms }));
+        }
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({ "env": args.env, "results": rows })
+        );
+    } else {
+        println!(
+            "CQL update, {} dims, 3×256 nets, 10 sampled actions",
+            args.env
+        );
+        for r in &rows {
+            println!(
+                "  threads {}  batch {:>4}  {:.1} ms/update",
+                r["threads"],
+                r["batch"],
+                r["update_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -151,6 +233,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env_bench(a),
         BenchCommand::Td3(a) => td3_bench(a),
+        BenchCommand::Cql(a) => cql_bench(a),
         BenchCommand::D3d(a) => d3d_bench(a),
     }
 }

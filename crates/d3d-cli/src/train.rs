@@ -1,4 +1,4 @@
-//! `d3d train --algo d3d|dt|defog|bc`: flags to offline training through d3d-algos' registry
+//! `d3d train --algo d3d|dt|defog|cql|bc`: flags to offline training through d3d-algos' registry
 //! (each algorithm's config from a preset, a `--config` file or, on `--resume`, the run
 //! itself), into a run folder (config.toml tagged with `algo`, metrics.jsonl, model and
 //! optimizer state), with a progress bar. `d3d eval --run DIR` evaluates the folder.
@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use d3d_algos::registry::{ConfigChoice, TrainRequest};
+use d3d_algos::registry::{ConfigChoice, TrainDrop, TrainRequest};
 use d3d_algos::Algo;
 use d3d_mujoco::EnvOptions;
 use d3d_nn::Preset;
@@ -47,6 +47,15 @@ pub struct TrainArgs {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Train on the dataset masked as an agent under i.i.d. drops at this rate would have
+    /// recorded it (dropped states replaced by the last received one, rewards held back and
+    /// handed over summed, as in evaluation): the paper's protocol for the offline baselines.
+    /// DT, CQL and BC; in [0, 1).
+    #[arg(long)]
+    train_drop_rate: Option<f64>,
+    /// Seed of the --train-drop-rate pattern (episode k's drops come from (seed, k)).
+    #[arg(long, default_value_t = 0, requires = "train_drop_rate")]
+    train_drop_seed: u64,
     /// libtorch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -94,6 +103,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         },
         device,
         command: std::env::args().collect::<Vec<_>>().join(" "),
+        train_drop: a.train_drop_rate.map(|rate| TrainDrop {
+            rate,
+            seed: a.train_drop_seed,
+        }),
     };
     let bar = ProgressBar::new(0);
     bar.set_style(

@@ -555,3 +555,83 @@ fn bad_sweep_files_exit_2_with_one_line() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read"));
 }
+
+/// `train_drop = "per-rate"`: a model per (seed, drop rate), trained on the dataset masked at
+/// that rate and evaluated there, gathered into one row beside the model trained once.
+#[test]
+fn per_rate_cells_train_on_masked_data_and_share_a_row() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    let out = dir.path().join("out");
+    let text = format!(
+        "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0]\nepisodes = 2\njobs = 2\n\
+         [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
+         [[algos]]\nlabel = \"BC\"\nalgo = \"bc\"\npreset = \"tiny\"\nsteps = 30\n\
+         [[algos]]\nlabel = \"BC-masked\"\nalgo = \"bc\"\npreset = \"tiny\"\nsteps = 30\n\
+         train_drop = \"per-rate\"\n",
+        out = s(&out),
+        data = s(&data),
+    );
+    let file = dir.path().join("sweep.toml");
+    std::fs::write(&file, &text).expect("write");
+    let dry = ok(&d3d(&["sweep", "--config", s(&file), "--dry-run"]));
+    assert!(dry.contains("BC-masked/seed0/mu0.5"), "{dry}");
+    ok(&d3d(&["sweep", "--config", s(&file)]));
+    let cell = |name: &str| out.join("Hopper-v4/random").join(name);
+    for (name, rate) in [("BC-masked/seed0/mu0", 0.0), ("BC-masked/seed0/mu0.5", 0.5)] {
+        let r = read_json(&cell(name).join("results.json"));
+        let rates: Vec<f64> = r["results"]
+            .as_array()
+            .expect("results")
+            .iter()
+            .map(|x| x["drop_rate"].as_f64().expect("rate"))
+            .collect();
+        assert_eq!(rates, [rate], "{name} is evaluated at its rate only");
+        let rec = read_json(&cell(name).join("run/dataset.json"));
+        assert_eq!(rec["train_drop"]["rate"], rate, "{rec}");
+        assert_eq!(rec["train_drop"]["seed"], 0, "{rec}");
+    }
+    assert!(read_json(&cell("BC/seed0/run/dataset.json"))
+        .get("train_drop")
+        .is_none());
+    // the masked data differ from the complete data
+    let fp = |name: &str| read_json(&cell(name).join("run/dataset.json"))["fingerprint"].clone();
+    assert_ne!(fp("BC-masked/seed0/mu0.5"), fp("BC/seed0"));
+    assert_eq!(
+        fp("BC-masked/seed0/mu0"),
+        fp("BC/seed0"),
+        "rate 0 masks nothing"
+    );
+    let report = read_json(&out.join("results.json"));
+    let row = report["tables"][0]["methods"]
+        .as_array()
+        .expect("methods")
+        .iter()
+        .find(|m| m["label"] == "BC-masked")
+        .expect("a BC-masked row")
+        .clone();
+    assert_eq!(row["seeds_done"], 1, "{row}");
+    assert_eq!(row["seeds"], serde_json::json!([0]));
+    for p in row["points"].as_array().expect("points") {
+        assert!(
+            p["mean"].as_f64().is_some(),
+            "every rate has its model: {row}"
+        );
+    }
+    let again = ok(&d3d(&["sweep", "--config", s(&file)]));
+    assert!(
+        again.contains("nothing to run") || !again.contains("done "),
+        "{again}"
+    );
+
+    // only for the algorithms that take masked data
+    let bad = text.replace(
+        "label = \"BC-masked\"\nalgo = \"bc\"",
+        "label = \"BC-masked\"\nalgo = \"defog\"",
+    );
+    std::fs::write(&file, bad).expect("write");
+    fails(
+        &d3d(&["sweep", "--config", s(&file), "--dry-run"]),
+        "key `algos[1].train_drop`: \"per-rate\" is for algo",
+    );
+}

@@ -15,6 +15,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::dataset::Dataset;
 use crate::env::{Env, EnvError, Step};
 
 /// How drop flags are drawn.
@@ -288,6 +289,55 @@ impl<E: Env> FrameDrop<E> {
     }
 }
 
+/// A dataset as an agent under drops would have recorded it (the paper's protocol for offline
+/// baselines: "we apply masking to the offline datasets to align with the frame drop rates
+/// before the start of training"). Episode k's flags come from `config`'s process reset with
+/// episode seed k; its first observation is never dropped. A dropped observation is replaced
+/// by the last received one (so is a dropped next observation); a row's reward is held back
+/// while the observation after it is dropped and handed over, summed, at the next received
+/// one or at the episode's end (eq. 2), so every episode keeps its return. Actions, flags and
+/// other arrays are kept. Returns the masked dataset and the fraction of observations dropped.
+pub fn mask_dataset(ds: &Dataset, config: &DropConfig) -> Result<(Dataset, f64), DropError> {
+    let mut process = DropProcess::new(config.clone())?;
+    let mut out = ds.clone();
+    let dim = ds.obs_dim;
+    let (mut dropped, mut flags_drawn) = (0usize, 0usize);
+    for (k, ep) in ds.episodes().iter().enumerate() {
+        process.reset(Some(k as u64));
+        // flag[i]: the observation after row i (o_{t+1}) is dropped
+        let flags: Vec<bool> = (ep.start..ep.end).map(|_| process.next_flag()).collect();
+        flags_drawn += flags.len();
+        dropped += flags.iter().filter(|f| **f).count();
+        let mut pending = 0f32;
+        for t in ep.start..ep.end {
+            let i = t - ep.start;
+            if i > 0 && flags[i - 1] {
+                out.observations
+                    .copy_within((t - 1) * dim..t * dim, t * dim);
+            }
+            pending += ds.rewards[t];
+            let last = t + 1 == ep.end;
+            out.rewards[t] = if flags[i] && !last {
+                0.0
+            } else {
+                std::mem::take(&mut pending)
+            };
+            if let Some(next) = out.next_observations.as_mut() {
+                if flags[i] {
+                    next[t * dim..(t + 1) * dim]
+                        .copy_from_slice(&out.observations[t * dim..(t + 1) * dim]);
+                }
+            }
+        }
+    }
+    let fraction = if flags_drawn == 0 {
+        0.0
+    } else {
+        dropped as f64 / flags_drawn as f64
+    };
+    Ok((out, fraction))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -543,5 +593,88 @@ mod tests {
         let (flags, s, _) = run_episode(&mut w, 0, 0.0);
         assert!(flags.iter().all(|d| !d));
         assert_eq!(s.longest_dropped_run, 0);
+    }
+
+    /// Two episodes (5 and 4 rows, the first cut by a time limit) with next_observations.
+    fn two_episodes() -> Dataset {
+        let obs: Vec<f32> = (0..9).flat_map(|t| [t as f32, -(t as f32)]).collect();
+        let next: Vec<f32> = (1..10).flat_map(|t| [t as f32, -(t as f32)]).collect();
+        let mut ds = Dataset::new(
+            2,
+            1,
+            obs,
+            (0..9).map(|t| t as f32 * 0.1).collect(),
+            (1..10).map(|t| t as f32).collect(),
+            vec![false, false, false, false, false, false, false, false, true],
+            vec![false, false, false, false, true, false, false, false, false],
+        )
+        .expect("dataset");
+        ds.next_observations = Some(next);
+        ds
+    }
+
+    #[test]
+    fn a_masked_dataset_is_what_an_agent_under_drops_records() {
+        let ds = two_episodes();
+        // drop o_1, o_2 of the first episode and o_4 (the next state of its last row) ...
+        let mask = DropConfig {
+            model: DropModel::Mask {
+                mask: vec![true, true, false, true],
+            },
+            seed: 0,
+        };
+        let (m, fraction) = mask_dataset(&ds, &mask).expect("mask");
+        let o = |d: &Dataset, t: usize| d.observation(t)[0];
+        // episode 1 shows o_0 o_0 o_0 o_3 o_3: o_1, o_2 and o_4 were dropped
+        assert_eq!(
+            (0..5).map(|t| o(&m, t)).collect::<Vec<_>>(),
+            [0., 0., 0., 3., 3.]
+        );
+        // rewards 1 2 3 4 5: r_0, r_1 held while o_1, o_2 are dropped, paid with r_2 at o_3
+        assert_eq!(&m.rewards[..5], &[0., 0., 6., 0., 9.]);
+        // the next state of row 3 (o_4) is dropped: the last received, o_3
+        let next = m.next_observations.as_ref().expect("next");
+        assert_eq!(next[3 * 2], 3.0);
+        assert_eq!(
+            next[4 * 2],
+            5.0,
+            "row 4's next state o_5 (flag 5 is past the mask)"
+        );
+        // ... and the same pattern at the second episode's start
+        assert_eq!(
+            (5..9).map(|t| o(&m, t)).collect::<Vec<_>>(),
+            [5., 5., 5., 8.]
+        );
+        assert_eq!(&m.rewards[5..], &[0., 0., 21., 9.]);
+        assert_eq!(m.actions, ds.actions);
+        assert_eq!((&m.terminals, &m.timeouts), (&ds.terminals, &ds.timeouts));
+        assert!((fraction - 6.0 / 9.0).abs() < 1e-12, "{fraction}");
+        // every episode keeps its return
+        assert_eq!(m.episode_returns(), ds.episode_returns());
+    }
+
+    #[test]
+    fn bernoulli_masks_are_seeded_and_keep_returns() {
+        let ds = two_episodes();
+        let cfg = |rate: f64, seed: u64| DropConfig {
+            model: DropModel::bernoulli(rate),
+            seed,
+        };
+        let (none, f0) = mask_dataset(&ds, &cfg(0.0, 3)).expect("mask");
+        assert_eq!((none, f0), (ds.clone(), 0.0));
+        let (a, fa) = mask_dataset(&ds, &cfg(0.6, 3)).expect("mask");
+        let (b, _) = mask_dataset(&ds, &cfg(0.6, 3)).expect("mask");
+        assert_eq!(a, b, "same seed, same mask");
+        assert!(fa > 0.0);
+        let differs = (4..12).any(|s| mask_dataset(&ds, &cfg(0.6, s)).expect("mask").0 != a);
+        assert!(differs, "other seeds, other masks");
+        assert_eq!(a.episode_returns(), ds.episode_returns());
+        assert_eq!(a.observation(0), ds.observation(0));
+        assert_eq!(
+            a.observation(5),
+            ds.observation(5),
+            "episode starts are received"
+        );
+        assert!(mask_dataset(&ds, &cfg(1.0, 0)).is_err());
     }
 }

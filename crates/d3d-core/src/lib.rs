@@ -17,7 +17,9 @@ pub mod scores;
 pub mod sequence;
 
 pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
-pub use drop::{DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop};
+pub use drop::{
+    mask_dataset, DropConfig, DropError, DropModel, DropProcess, DropStats, DroppedStep, FrameDrop,
+};
 pub use env::{Env, EnvError, EnvSpec, Step, VecEnv};
 pub use eval::{
     mean_ci, run_episodes, Agent, EpisodeResult, Estimation, HoldLast, MeanCi, RandomAgent,

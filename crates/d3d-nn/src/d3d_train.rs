@@ -30,7 +30,7 @@ pub struct TrainProgress {
 
 /// The libtorch seed of training step `step` (diffusion steps, noise, condition dropout).
 fn step_seed(seed: u64, step: usize) -> i64 {
-    (seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64) as i64 & i64::MAX
+    crate::training::step_seed(0x9E37_79B9_7F4A_7C15, seed, step)
 }
 
 /// Trains D3D on `ds` into `dir` (continuing its last checkpoint when `resume`; `cfg` may then

@@ -34,7 +34,7 @@ pub struct DtProgress {
 
 /// The libtorch seed of training step `step` (dropout).
 fn step_seed(seed: u64, step: usize) -> i64 {
-    (seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ step as u64) as i64 & i64::MAX
+    crate::training::step_seed(0xD1B5_4A32_D192_ED03, seed, step)
 }
 
 /// Reads a DT / DeFog run's `config.toml`.

@@ -27,6 +27,7 @@ pub mod actor;
 pub mod adam;
 pub mod bc;
 pub mod checkpoint;
+pub mod cql;
 pub mod d3d;
 pub mod d3d_train;
 pub mod dapg;

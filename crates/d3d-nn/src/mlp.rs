@@ -12,10 +12,35 @@ pub struct Mlp {
 
 impl Mlp {
     pub fn new(p: nn::Path, dims: &[i64]) -> Self {
+        Self::with_init(p, dims, |_, _, _| None)
+    }
+
+    /// As [`Mlp::new`], with `init(layer, fan_in, fan_out)` giving the (weight, bias) inits of
+    /// a layer, or `None` for PyTorch's default.
+    pub fn with_init(
+        p: nn::Path,
+        dims: &[i64],
+        init: impl Fn(usize, i64, i64) -> Option<(nn::Init, nn::Init)>,
+    ) -> Self {
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(i, w)| crate::init::linear(&p / format!("l{i}"), w[0], w[1]))
+            .map(|(i, w)| {
+                let lp = &p / format!("l{i}");
+                match init(i, w[0], w[1]) {
+                    None => crate::init::linear(lp, w[0], w[1]),
+                    Some((ws_init, bs_init)) => nn::linear(
+                        lp,
+                        w[0],
+                        w[1],
+                        nn::LinearConfig {
+                            ws_init,
+                            bs_init: Some(bs_init),
+                            bias: true,
+                        },
+                    ),
+                }
+            })
             .collect();
         Self { layers }
     }

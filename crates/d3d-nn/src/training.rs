@@ -61,6 +61,12 @@ pub(crate) fn truncate_jsonl(path: &Path, step: usize) -> Result<(), TrainError>
     write_atomic(path, &kept)
 }
 
+/// The libtorch seed of training step `step` of a run seeded `seed`, `salt` apart per
+/// algorithm: seeding each step so makes a resumed run draw what the uninterrupted one drew.
+pub(crate) fn step_seed(salt: u64, seed: u64, step: usize) -> i64 {
+    (seed.wrapping_mul(salt) ^ step as u64) as i64 & i64::MAX
+}
+
 /// target ← τ·source + (1 − τ)·target, variable by variable (matched by name).
 pub fn soft_update(target: &mut nn::VarStore, source: &nn::VarStore, tau: f64) {
     let src = source.variables();

@@ -25,6 +25,9 @@ pub struct Cell {
     /// The training seed of the cell's model, for the report: `seed`, or a pretrained run's
     /// (its config.toml); `None` for frozen policies.
     pub(crate) train_seed: Option<u64>,
+    /// `train_drop = "per-rate"`: the drop rate the cell's model trains on (its dataset
+    /// masked) and is evaluated at.
+    pub(crate) train_drop: Option<f64>,
 }
 
 impl Cell {
@@ -39,6 +42,12 @@ impl Cell {
 
     pub(crate) fn results(&self) -> PathBuf {
         self.dir.join("results.json")
+    }
+
+    /// The drop rates the cell is evaluated at: its `train_drop` rate, else the sweep's.
+    pub(crate) fn drop_rates(&self, sw: &Sweep) -> Vec<f64> {
+        self.train_drop
+            .map_or_else(|| sw.drop_rates.clone(), |rate| vec![rate])
     }
 }
 
@@ -58,6 +67,7 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
                     algo: ai,
                     seed: None,
                     train_seed: None,
+                    train_drop: None,
                 });
             }
             for r in a.runs.iter().flatten().filter(|r| r.env == t.env) {
@@ -74,6 +84,7 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
                     algo: ai,
                     seed: None,
                     train_seed: r.seed,
+                    train_drop: None,
                 });
             }
         }
@@ -82,8 +93,20 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
         for (ti, t) in sw.tasks.iter().enumerate() {
             for (di, d) in t.datasets.iter().enumerate() {
                 for (ai, a) in sw.algos.iter().enumerate() {
-                    if a.trains() && !a.pretrained(&t.env, &d.name, seed) {
-                        let name = format!("{}/{}/{}/seed{seed}", t.env, d.name, a.label);
+                    if !a.trains() || a.pretrained(&t.env, &d.name, seed) {
+                        continue;
+                    }
+                    let base = format!("{}/{}/{}/seed{seed}", t.env, d.name, a.label);
+                    // per-rate: a model per drop rate, `seed<S>/mu<rate>`
+                    let per: Vec<(String, Option<f64>)> = match a.train_drop {
+                        TrainDropMode::None => vec![(base, None)],
+                        TrainDropMode::PerRate => sw
+                            .drop_rates
+                            .iter()
+                            .map(|&r| (format!("{base}/mu{r}"), Some(r)))
+                            .collect(),
+                    };
+                    for (name, train_drop) in per {
                         cells.push(Cell {
                             dir: sw.out.join(&name),
                             name,
@@ -93,6 +116,7 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
                             algo: ai,
                             seed: Some(seed),
                             train_seed: Some(seed),
+                            train_drop,
                         });
                     }
                 }
@@ -107,12 +131,13 @@ pub(crate) fn read_results(path: &Path) -> Option<EvalReport> {
     EvalReport::read(path).ok()
 }
 
-/// Whether a cell's results hold every (drop rate, estimation) of the sweep, with its episodes
-/// and eval seed.
-pub(crate) fn covers(r: &EvalReport, sw: &Sweep, algo: &AlgoSpec) -> bool {
+/// Whether a cell's results hold every (drop rate, estimation) of the cell, with the sweep's
+/// episodes and eval seed.
+pub(crate) fn covers(r: &EvalReport, sw: &Sweep, cell: &Cell) -> bool {
+    let algo = &sw.algos[cell.algo];
     r.episodes.is_none_or(|e| e == sw.episodes)
         && r.seed.is_none_or(|s| s == sw.eval_seed)
-        && sw.drop_rates.iter().all(|&rate| {
+        && cell.drop_rates(sw).iter().all(|&rate| {
             algo.estimation
                 .iter()
                 .all(|&e| r.setting(rate, e).is_some())
@@ -160,10 +185,9 @@ pub(crate) fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
 }
 
 pub(crate) fn status(sw: &Sweep, cell: &Cell) -> Status {
-    let algo = &sw.algos[cell.algo];
     let mut stale_results = false;
     if let Some(r) = read_results(&cell.results()) {
-        if covers(&r, sw, algo) {
+        if covers(&r, sw, cell) {
             return Status::Done;
         }
         stale_results = true;

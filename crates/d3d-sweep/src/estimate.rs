@@ -4,6 +4,7 @@
 
 use d3d_algos::Algo;
 use d3d_nn::bc::BcConfig;
+use d3d_nn::cql::CqlConfig;
 use d3d_nn::dt::DtConfig;
 use d3d_nn::Preset;
 
@@ -45,7 +46,7 @@ pub(crate) fn cost(sw: &Sweep, algo: Algo, preset: Option<Preset>) -> Cost {
 
 /// Training steps of a cell's run in all (DeFog: the masked phase + fine-tuning): the run's
 /// config.toml (`train_steps` + `finetune_steps`), else the preset's (`Preset::config`,
-/// `DtConfig::preset`), with the algo's `steps` in place of `train_steps`.
+/// `DtConfig::preset`, ...), with the algo's `steps` in place of `train_steps`.
 pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
     let a = &sw.algos[cell.algo];
     let from_run = std::fs::read_to_string(cell.run_dir().join("config.toml"))
@@ -68,6 +69,7 @@ pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
             (c.train_steps, c.finetune_steps)
         }
         Algo::Bc => (BcConfig::preset(preset, env).train_steps, 0),
+        Algo::Cql => (CqlConfig::preset(preset, env).train_steps, 0),
         Algo::Td3 => (0, 0),
     });
     a.steps.unwrap_or(train) + finetune
@@ -84,7 +86,8 @@ pub(crate) fn eval_secs(sw: &Sweep, cell: &Cell) -> f64 {
     let a = &sw.algos[cell.algo];
     let c = cost(sw, a.algo, a.preset);
     let decision_ms = c.decision_ms + c.decision_ms_per_episode * sw.episodes as f64;
-    let steps = sw.drop_rates.len() * a.estimation.len() * sw.tasks[cell.task].max_episode_steps;
+    let steps =
+        cell.drop_rates(sw).len() * a.estimation.len() * sw.tasks[cell.task].max_episode_steps;
     PROCESS_SECONDS + steps as f64 * decision_ms / 1000.0
 }
 
@@ -250,6 +253,7 @@ pub(crate) fn logged_cell(sw: &Sweep, name: &str) -> Option<Cell> {
         algo,
         seed: Some(seed),
         train_seed: Some(seed),
+        train_drop: None,
     })
 }
 

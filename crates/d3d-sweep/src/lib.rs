@@ -22,10 +22,10 @@
 //!                                  # algo trains; the name labels tables, figures and folders
 //! [[algos]]                        # required, one or more
 //! label = "D3D"                    # required: the method's name (rows, legends, folders)
-//! algo = "d3d"                     # required: d3d | dt | defog | bc (trained offline on each
-//!                                  # dataset) | td3 (a frozen online policy, evaluated only)
-//! preset = "cpu"                   # d3d/dt/defog/bc, required: paper | cpu | tiny
-//! steps = 150000                   # d3d/dt/defog, optional: training steps (the preset's;
+//! algo = "d3d"                     # required: d3d | dt | defog | cql | bc (trained offline on
+//!                                  # each dataset) | td3 (a frozen online policy, evaluated only)
+//! preset = "cpu"                   # trained algos, required: paper | cpu | tiny
+//! steps = 150000                   # trained algos, optional: training steps (the preset's;
 //!                                  # DeFog: the masked phase, its fine-tuning follows)
 //! estimation = ["iterative", "direct"]  # d3d only, optional: how D3D fills a dropped frame
 //!                                  # (default all three: iterative, direct, hold)
@@ -44,6 +44,9 @@
 //!                                  # env, trained there instead of the preset, its seed and
 //!                                  # (with `steps`) steps set per cell; checked before
 //!                                  # anything runs. The time estimate still uses the preset's
+//! train_drop = "per-rate"          # dt/cql/bc, optional: "none" (default) or "per-rate": a
+//!                                  # model per (seed, drop rate μ), trained on the dataset
+//!                                  # masked at μ (`d3d train --train-drop-rate`), evaluated at μ
 //! ```
 //! Unknown keys, a missing required key, a dataset or policy file that is not there, a drop
 //! rate that is not a number or is outside [0, 1), duplicate labels, envs, seeds or rates are
@@ -61,7 +64,10 @@
 //! `<out>/<env>/<dataset>/<label>/pretrained/` (`results.json`, `eval.log`), evaluating the
 //! given run folder (never written to); it counts as one seed. An algo with both `runs` and
 //! `preset` has trained cells too, for each seed of the sweep that the (env, dataset)'s run
-//! was not trained with (e.g. the shipped seed-0 model plus trained seeds 1 and 2).
+//! was not trained with (e.g. the shipped seed-0 model plus trained seeds 1 and 2). An algo
+//! with `train_drop = "per-rate"` has a cell per (seed, drop rate μ),
+//! `<out>/<env>/<dataset>/<label>/seed<S>/mu<μ>/`, whose results hold μ only; the report takes
+//! a seed's drop-rate cells together as one seed of one row.
 //! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
 //! datasets and algos of the first seed before any of the second), so the tables fill in early.
 //!

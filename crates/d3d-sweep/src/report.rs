@@ -63,8 +63,9 @@ pub(crate) struct Point {
 pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
     let loaded: Vec<Option<EvalReport>> = cells
         .iter()
-        .map(|c| read_results(&c.results()).filter(|r| covers(r, sw, &sw.algos[c.algo])))
+        .map(|c| read_results(&c.results()).filter(|r| covers(r, sw, c)))
         .collect();
+    let (cells, loaded) = &per_seed(cells, loaded);
     let mut tables = Vec::new();
     for (ti, task) in sw.tasks.iter().enumerate() {
         let datasets: Vec<Option<usize>> = if task.datasets.is_empty() {
@@ -211,6 +212,37 @@ pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
     )?;
     crate::write_atomic(&sw.out.join("results.md"), markdown(&report).as_bytes())?;
     Ok(report)
+}
+
+/// The cells and results with each seed's per-rate cells (`train_drop = "per-rate"`) taken
+/// together: one entry per seed, holding the settings of its done drop-rate cells.
+fn per_seed(
+    cells: &[Cell],
+    loaded: Vec<Option<EvalReport>>,
+) -> (Vec<Cell>, Vec<Option<EvalReport>>) {
+    let (mut out_cells, mut out): (Vec<Cell>, Vec<Option<EvalReport>>) = (Vec::new(), Vec::new());
+    for (c, r) in cells.iter().zip(loaded) {
+        let same = |o: &Cell| {
+            o.train_drop.is_some()
+                && (o.task, o.dataset, o.algo, o.seed) == (c.task, c.dataset, c.algo, c.seed)
+        };
+        match out_cells
+            .iter()
+            .position(same)
+            .filter(|_| c.train_drop.is_some())
+        {
+            Some(i) => match (&mut out[i], r) {
+                (Some(into), Some(r)) => into.results.extend(r.results),
+                (slot @ None, Some(r)) => *slot = Some(r),
+                (_, None) => {}
+            },
+            None => {
+                out_cells.push(c.clone());
+                out.push(r);
+            }
+        }
+    }
+    (out_cells, out)
 }
 
 pub(crate) fn markdown(r: &Report) -> String {

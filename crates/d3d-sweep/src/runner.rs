@@ -133,6 +133,14 @@ pub(crate) fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString>
     if let Some(s) = cell.seed {
         v.extend(["--seed".into(), s.to_string().into()]);
     }
+    if let Some(rate) = cell.train_drop {
+        // the mask's seed is the training seed: each seed sees its own pattern
+        v.extend(["--train-drop-rate".into(), rate.to_string().into()]);
+        v.extend([
+            "--train-drop-seed".into(),
+            cell.seed.unwrap_or(0).to_string().into(),
+        ]);
+    }
     v.extend(["--out".into(), cell.run_dir().into_os_string()]);
     v.extend(["--threads".into(), "1".into()]);
     if resume {
@@ -154,7 +162,7 @@ pub(crate) fn eval_args(sw: &Sweep, cell: &Cell) -> Vec<OsString> {
         ]),
         None => v.extend(["--run".into(), cell.run_dir().into_os_string()]),
     }
-    v.extend(["--drop-rates".into(), csv(&sw.drop_rates).into()]);
+    v.extend(["--drop-rates".into(), csv(&cell.drop_rates(sw)).into()]);
     v.extend(["--episodes".into(), sw.episodes.to_string().into()]);
     v.extend(["--seed".into(), sw.eval_seed.to_string().into()]);
     v.extend(["--label".into(), a.label.clone().into()]);
@@ -337,8 +345,7 @@ fn run_local(
                     }
                 }
                 Phase::Eval => {
-                    let ok = read_results(&cell.results())
-                        .is_some_and(|f| covers(&f, sw, &sw.algos[cell.algo]));
+                    let ok = read_results(&cell.results()).is_some_and(|f| covers(&f, sw, cell));
                     if ok {
                         bar.suspend(|| println!("done {} in {}", cell.name, human_secs(secs)));
                         bar.inc(1);

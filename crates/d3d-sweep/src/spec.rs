@@ -53,6 +53,20 @@ pub(crate) struct AlgoSpec {
     pub(crate) runs: Option<Vec<PretrainedRun>>,
     /// Trained algos: a full config file per env, trained instead of the preset there.
     pub(crate) configs: Vec<(String, PathBuf)>,
+    /// How the training data see drops (`train_drop`).
+    pub(crate) train_drop: TrainDropMode,
+}
+
+/// An algo entry's `train_drop`: whether its models train on the complete dataset (`none`,
+/// one model per seed, evaluated at every drop rate) or on the dataset masked at each drop
+/// rate (`per-rate`, the paper's protocol for offline baselines: one model per seed and drop
+/// rate, evaluated at that rate). DT, CQL and BC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainDropMode {
+    #[default]
+    None,
+    PerRate,
 }
 
 /// One entry of an algo's `runs` table.
@@ -171,6 +185,9 @@ pub struct AlgoFile {
     /// `{ "ENV" = "CONFIG.toml" }`.
     #[serde(default)]
     pub configs: Option<toml::Value>,
+    /// `"none"` (default) or `"per-rate"`.
+    #[serde(default)]
+    pub train_drop: TrainDropMode,
 }
 
 /// A type error of the sweep file as `key `PATH`: message` (serde's "unknown field" and
@@ -374,7 +391,25 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
             policy,
             runs,
             configs,
+            train_drop,
         } = raw;
+        if train_drop == TrainDropMode::PerRate {
+            if !d3d_algos::registry::TrainDrop::takes(algo) {
+                return Err(a.error(
+                    "train_drop",
+                    format!(
+                        "\"per-rate\" is for algo = \"dt\", \"cql\" or \"bc\", not {}",
+                        algo.tag()
+                    ),
+                ));
+            }
+            if runs.is_some() {
+                return Err(a.error(
+                    "train_drop",
+                    "not with `runs` (a pretrained run was trained on one dataset)",
+                ));
+            }
+        }
         check_name(a, "label", &label)?;
         if algos.iter().any(|o| o.label == label) {
             return Err(a.error("label", format!("`{label}` is used twice")));
@@ -439,6 +474,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 policy: None,
                 runs,
                 configs,
+                train_drop,
             }
         } else {
             let given = [
@@ -463,6 +499,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 policy: Some(policy),
                 runs: None,
                 configs: Vec::new(),
+                train_drop: TrainDropMode::None,
             }
         };
         algos.push(spec);

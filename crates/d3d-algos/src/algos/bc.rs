@@ -7,10 +7,9 @@ use std::path::Path;
 
 use d3d_nn::bc::{train_bc, BcConfig};
 use d3d_nn::policy::PolicyMeta;
-use d3d_nn::Preset;
 
-use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
-use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
+use crate::algorithm::{Algo, Algorithm, TrainProgress, TrainRequest, TrainSummary};
+use crate::config::{config_file_methods, plain_run_config, resolve_config};
 use crate::evaluate::{LoadOptions, LoadedAgent};
 use crate::{Context, Result};
 
@@ -18,19 +17,7 @@ use crate::{Context, Result};
 pub struct Bc;
 pub static BC: Bc = Bc;
 
-impl RunConfig for BcConfig {
-    const WHAT: &'static str = "BC";
-    run_config_fields!();
-    fn from_preset(preset: Preset, env: &str, _tag: &str) -> Self {
-        BcConfig::preset(preset, env)
-    }
-    fn read_run(dir: &Path) -> Result<Self> {
-        Ok(d3d_nn::bc::read_config(dir)?)
-    }
-    fn check(&self, _tag: &str) -> Result<()> {
-        Ok(self.validate()?)
-    }
-}
+plain_run_config!(BcConfig, "BC", BcConfig::preset, d3d_nn::bc::read_config);
 
 impl Algorithm for Bc {
     fn algo(&self) -> Algo {
@@ -43,13 +30,7 @@ impl Algorithm for Bc {
         d3d_nn::bc::ALGO
     }
 
-    fn check_config_file(&self, env: &str, path: &Path) -> Result<()> {
-        crate::config::read_config_file::<BcConfig>(self.tag(), env, path).map(drop)
-    }
-
-    fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool> {
-        same_config::<BcConfig>(self.tag(), env, dir, choice)
-    }
+    config_file_methods!(BcConfig);
 
     fn train(
         &self,
@@ -59,24 +40,10 @@ impl Algorithm for Bc {
     ) -> Result<TrainSummary> {
         let cfg: BcConfig =
             resolve_config(self.tag(), &req.spec.id, req.out, req.resume, &req.config)?;
-        let spec = req.spec;
-        let meta = PolicyMeta {
-            env: spec.id.clone(),
-            use_contact_forces: req.use_contact_forces,
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-            hidden: cfg.hidden.clone(),
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-            step: 0,
-            seed: cfg.seed,
-            eval_return: None,
-            command: req.command.clone(),
-        };
-        let id = &spec.id;
+        let id = &req.spec.id;
         let model = train_bc(
             &cfg,
-            meta,
+            policy_meta(req, &cfg.hidden, cfg.seed),
             req.dataset,
             req.out,
             req.resume,
@@ -105,13 +72,41 @@ impl Algorithm for Bc {
     }
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
-        opts.no_planner_options(format!("{} is a BC run", dir.display()))?;
-        let path = d3d_nn::checkpoint::file(dir, d3d_nn::bc::POLICY_FILE);
-        let mut agent =
-            LoadedAgent::policy_file(&path, self.tag(), self.name(), "--run", opts.device)?;
-        agent
-            .extra
-            .insert("run".into(), dir.display().to_string().into());
-        Ok(agent)
+        policy_agent(self, dir, d3d_nn::bc::POLICY_FILE, opts)
     }
+}
+
+/// The policy file's metadata for a run of `req` (its task, dims and bounds) whose actor has
+/// `hidden` widths (BC and CQL write one).
+pub(crate) fn policy_meta(req: &TrainRequest, hidden: &[i64], seed: u64) -> PolicyMeta {
+    let spec = req.spec;
+    PolicyMeta {
+        env: spec.id.clone(),
+        use_contact_forces: req.use_contact_forces,
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        hidden: hidden.to_vec(),
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        step: 0,
+        seed,
+        eval_return: None,
+        command: req.command.clone(),
+    }
+}
+
+/// The agent of a run folder whose policy is the plain actor file `policy` (BC, CQL).
+pub(crate) fn policy_agent(
+    algo: &dyn Algorithm,
+    dir: &Path,
+    policy: &str,
+    opts: &LoadOptions,
+) -> Result<LoadedAgent> {
+    opts.no_planner_options(format!("{} is a {} run", dir.display(), algo.name()))?;
+    let path = d3d_nn::checkpoint::file(dir, policy);
+    let mut agent = LoadedAgent::policy_file(&path, algo.tag(), algo.name(), "--run", opts.device)?;
+    agent
+        .extra
+        .insert("run".into(), dir.display().to_string().into());
+    Ok(agent)
 }

@@ -14,8 +14,8 @@ use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::diffusion::Prediction;
 use d3d_nn::Preset;
 
-use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
-use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
+use crate::algorithm::{Algo, Algorithm, TrainProgress, TrainRequest, TrainSummary};
+use crate::config::{config_file_methods, plain_run_config, resolve_config};
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
 use crate::{Context, Result};
 
@@ -23,19 +23,12 @@ use crate::{Context, Result};
 pub struct D3d;
 pub static D3D: D3d = D3d;
 
-impl RunConfig for D3dConfig {
-    const WHAT: &'static str = "D3D";
-    run_config_fields!();
-    fn from_preset(preset: Preset, env: &str, _tag: &str) -> Self {
-        preset.config(env)
-    }
-    fn read_run(dir: &Path) -> Result<Self> {
-        Ok(read_config(dir)?)
-    }
-    fn check(&self, _tag: &str) -> Result<()> {
-        Ok(self.validate()?)
-    }
-}
+plain_run_config!(
+    D3dConfig,
+    "D3D",
+    |p: Preset, env| p.config(env),
+    read_config
+);
 
 impl Algorithm for D3d {
     fn algo(&self) -> Algo {
@@ -48,13 +41,7 @@ impl Algorithm for D3d {
         d3d_nn::d3d::ALGO
     }
 
-    fn check_config_file(&self, env: &str, path: &Path) -> Result<()> {
-        crate::config::read_config_file::<D3dConfig>(self.tag(), env, path).map(drop)
-    }
-
-    fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool> {
-        same_config::<D3dConfig>(self.tag(), env, dir, choice)
-    }
+    config_file_methods!(D3dConfig);
 
     fn train(
         &self,

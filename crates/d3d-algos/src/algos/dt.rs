@@ -12,8 +12,8 @@ use d3d_nn::dt::{DtAgent, DtConfig, DtModel};
 use d3d_nn::dt_train::train_dt;
 use d3d_nn::Preset;
 
-use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
-use crate::config::{resolve_config, run_config_fields, same_config, RunConfig};
+use crate::algorithm::{Algo, Algorithm, TrainProgress, TrainRequest, TrainSummary};
+use crate::config::{config_file_methods, resolve_config, run_config_fields, RunConfig};
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
 use crate::{Context, Result};
 
@@ -71,13 +71,7 @@ impl Algorithm for Dt {
         }
     }
 
-    fn check_config_file(&self, env: &str, path: &Path) -> Result<()> {
-        crate::config::read_config_file::<DtConfig>(self.tag(), env, path).map(drop)
-    }
-
-    fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool> {
-        same_config::<DtConfig>(self.tag(), env, dir, choice)
-    }
+    config_file_methods!(DtConfig);
 
     fn train(
         &self,

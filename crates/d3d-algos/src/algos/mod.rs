@@ -3,6 +3,7 @@
 //! a run folder with progress, and its agent for evaluation under drops.
 
 pub mod bc;
+pub mod cql;
 pub mod d3d;
 pub mod dt;
 pub mod td3;
