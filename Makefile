@@ -3,7 +3,7 @@
 CARGO ?= cargo
 export D3D_ASSETS ?= $(CURDIR)/.deps/assets
 
-.PHONY: all build build-cuda deps test-deps test demo bench fmt clippy clean-deps
+.PHONY: all build build-cuda deps test-deps test test-slurm demo bench fmt clippy clean-deps
 
 all: build
 
@@ -31,6 +31,11 @@ build-cuda: deps
 
 test: build test-deps
 	D3D_PYREF=$(CURDIR)/.deps/pyref/bin/python $(CARGO) test --release --workspace
+
+# The Slurm runner against a real one-node Slurm on this host (installs Debian's slurm-wlm
+# and munge where missing, as root; a few minutes): scripts/slurm_test.sh.
+test-slurm: build
+	bash scripts/slurm_test.sh
 
 demo: build
 	bash scripts/demo.sh

@@ -635,3 +635,93 @@ fn per_rate_cells_train_on_masked_data_and_share_a_row() {
         "key `algos[1].train_drop`: \"per-rate\" is for algo",
     );
 }
+
+/// What a Slurm array task runs, without Slurm: `--cell NAME` trains and evaluates that one
+/// cell in the foreground (then skips it), `--status` lists each cell, and `--runner slurm
+/// --dry-run` prints the job-array script of the cells left, submitting nothing.
+#[test]
+fn one_cell_status_and_the_slurm_script() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    let out = dir.path().join("out");
+    let text = format!(
+        "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0, 1]\nepisodes = 2\n\
+         [slurm]\npartition = \"short\"\nmem = \"2G\"\n\
+         [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
+         [[algos]]\nlabel = \"BC\"\nalgo = \"bc\"\npreset = \"tiny\"\nsteps = 30\n",
+        out = s(&out),
+        data = s(&data),
+    );
+    let file = dir.path().join("sweep.toml");
+    std::fs::write(&file, &text).expect("write");
+    let cfg = s(&file);
+    let cell = "Hopper-v4/random/BC/seed1";
+    ok(&d3d(&["sweep", "--config", cfg, "--cell", cell]));
+    assert!(out.join(cell).join("results.json").is_file());
+    assert!(
+        !out.join("Hopper-v4/random/BC/seed0").exists(),
+        "only that cell ran"
+    );
+    let again = ok(&d3d(&["sweep", "--config", cfg, "--cell", cell]));
+    assert!(again.contains("skip"), "{again}");
+    let status = ok(&d3d(&["sweep", "--config", cfg, "--status"]));
+    assert!(
+        status.contains("to do      -                Hopper-v4/random/BC/seed0"),
+        "{status}"
+    );
+    assert!(
+        status.contains(&format!("done       -                {cell}")),
+        "{status}"
+    );
+    assert!(status.contains("2 cells: 1 to do, 1 done"), "{status}");
+
+    let script = ok(&d3d(&[
+        "sweep",
+        "--config",
+        cfg,
+        "--runner",
+        "slurm",
+        "--dry-run",
+        "--mem",
+        "4G",
+        "--extra",
+        "--qos=low",
+    ]));
+    for line in [
+        "#SBATCH --array=0-0",
+        "#SBATCH --requeue",
+        "#SBATCH --partition=short",
+        "#SBATCH --mem=4G",
+        "#SBATCH --qos=low",
+        "  'Hopper-v4/random/BC/seed0'",
+        "--cell \"${cells[$SLURM_ARRAY_TASK_ID]}\"",
+    ] {
+        assert!(script.contains(line), "`{line}` not in:\n{script}");
+    }
+    assert!(
+        !script.contains(cell),
+        "a done cell is not submitted:\n{script}"
+    );
+    assert!(!out.join("slurm").exists(), "--dry-run writes nothing");
+
+    fails(
+        &d3d(&[
+            "sweep",
+            "--config",
+            cfg,
+            "--cell",
+            "Hopper-v4/random/BC/seed7",
+        ]),
+        "--cell Hopper-v4/random/BC/seed7: not a cell of sweep file",
+    );
+    fails(
+        &d3d(&["sweep", "--config", cfg, "--partition", "short"]),
+        "go with --runner slurm",
+    );
+    let bad = text.replace("mem = \"2G\"", "memory = \"2G\"");
+    std::fs::write(&file, bad).expect("write");
+    fails(
+        &d3d(&["sweep", "--config", cfg, "--dry-run"]),
+        "key `slurm.memory`: unknown key",
+    );
+}

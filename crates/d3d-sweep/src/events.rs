@@ -87,6 +87,14 @@ pub enum Event {
         #[serde(default)]
         available: Option<u64>,
     },
+    /// `--runner slurm` submitted a job array: `cells[i]` is array task i of `job`.
+    Submit {
+        job: String,
+        #[serde(default)]
+        script: String,
+        #[serde(default)]
+        cells: Vec<String>,
+    },
     /// The sweep process ends.
     End {
         #[serde(default)]

@@ -14,6 +14,9 @@
 //! jobs = 2                         # optional (number of cores): cells at once; --jobs overrides
 //! costs = "my-machine.toml"        # optional: cost-table rows of this machine, before the
 //!                                  # built-in table (crates/d3d-sweep/costs.toml, its layout)
+//! [slurm]                          # optional: sbatch settings of `--runner slurm` (flags of
+//! partition = "cpu"                # the same names override them): partition, time,
+//! time = "04:00:00"                # cpus_per_task (1), mem, gpus, account, extra
 //!
 //! [[tasks]]                        # required, one or more
 //! env = "Hopper-v4"                # required: Gymnasium ID (`d3d envs`)
@@ -145,9 +148,16 @@
 //! aggregate as `<out>/results.json`. A failed cell does not stop the others: the sweep
 //! reports each failed cell and its log's last error line at the end and exits 2.
 //!
+//! # Runners
+//! By default the cells run as children of the sweep process ([`runner::LocalRunner`]).
+//! `--runner slurm` submits the cells left as one Slurm job array and returns; each array task
+//! runs `d3d sweep --config FILE --cell NAME`, the same training and evaluation into the same
+//! folders ([`slurm`]). `--status` shows each cell's state on disk and in Slurm.
+//!
 //! Modules: [`spec`] (the sweep file), [`cells`] (cells and their status), [`costs`] (the cost
-//! table), [`estimate`] (time and memory), [`runner`] (the [`runner::CellRunner`] seam and the local runner), [`events`] (the
-//! sweep log), [`report`] (tables, figures, JSON), [`figure`] (score vs drop rate plots).
+//! table), [`estimate`] (time and memory), [`runner`] (the [`runner::CellRunner`] seam and the
+//! local runner), [`slurm`] (the Slurm runner), [`events`] (the sweep log), [`report`]
+//! (tables, figures, JSON), [`figure`] (score vs drop rate plots).
 
 pub mod cells;
 pub mod costs;
@@ -156,6 +166,7 @@ pub mod events;
 pub mod figure;
 pub mod report;
 pub mod runner;
+pub mod slurm;
 pub mod spec;
 
 use std::path::{Path, PathBuf};
@@ -180,6 +191,23 @@ pub struct SweepOptions {
     pub report: bool,
     /// Cells at once (None: the sweep file's `jobs`, else the number of cores).
     pub jobs: Option<usize>,
+    /// Who runs the cells.
+    pub runner: RunnerKind,
+    /// `--runner slurm` settings given as flags (over the sweep file's `[slurm]`).
+    pub slurm: crate::slurm::SlurmOptions,
+    /// Run this one cell (its name, as `--dry-run` lists it) in the foreground: what each
+    /// Slurm array task does.
+    pub cell: Option<String>,
+    /// Show each cell's status (on disk, and in Slurm where submitted); run nothing.
+    pub status: bool,
+}
+
+/// `--runner`: the cells as children of this process, or as a Slurm job array.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum RunnerKind {
+    #[default]
+    Local,
+    Slurm,
 }
 
 /// The error and its causes on one line (`outer: inner: root`), newlines folded to spaces.
@@ -205,6 +233,17 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     };
     let sw = parse(&args.config, need)?;
     let cells = cells(&sw);
+    if let Some(name) = &args.cell {
+        return run_one(&sw, &cells, name);
+    }
+    if args.status {
+        crate::slurm::print_status(&sw, &cells);
+        return Ok(());
+    }
+    if args.runner == RunnerKind::Slurm {
+        let opts = sw.slurm.overridden_by(&args.slurm);
+        return crate::slurm::submit(&sw, &cells, &opts, &args.config, args.dry_run);
+    }
     let jobs = args
         .jobs
         .or(sw.jobs)
@@ -249,6 +288,38 @@ pub fn run(args: &SweepOptions) -> Result<()> {
         first.error,
         sw.out.join("sweep.jsonl").display()
     ))
+}
+
+/// `--cell NAME`: runs that cell (training with resume, then evaluation) as the local runner
+/// would, in the foreground, holding the cell's folder rather than the whole `out`, so the
+/// array tasks of one sweep run side by side. A done cell is skipped.
+fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
+    let Some(i) = cells.iter().position(|c| c.name == name) else {
+        anyhow::bail!(
+            "--cell {name}: not a cell of sweep file {} (`--dry-run` lists them)",
+            sw.file
+        );
+    };
+    let cell = &cells[i];
+    std::fs::create_dir_all(&cell.dir)
+        .with_context(|| format!("--cell {name}: cannot create {}", cell.dir.display()))?;
+    let _lock = d3d_core::fsx::DirLock::acquire(&cell.dir)
+        .with_context(|| format!("--cell {name}: {}", cell.dir.display()))?;
+    let mut log = EventLog::open(&sw.out.join("sweep.jsonl"))?;
+    if matches!(status(sw, cell), Status::Done) {
+        println!("skip {name} (done: {})", cell.results().display());
+        return log.log(Some(name), Event::Skip);
+    }
+    let failures = LocalRunner::new(1)?.run(sw, cells, &[i], &mut log)?;
+    match failures.first() {
+        None => Ok(()),
+        Some(f) => Err(anyhow!(
+            "--cell {name} ({}): {} (log: {})",
+            f.phase,
+            f.error,
+            f.log.display()
+        )),
+    }
 }
 
 /// Runs the cells that are not done with `runner`; returns the failed ones. Every event goes

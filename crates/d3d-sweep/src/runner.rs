@@ -476,6 +476,18 @@ fn run_local(
 /// The executable children run: this very binary. On Linux `/proc/self/exe`, which a child
 /// execs as the parent's own file even after a rebuild replaced (unlinked) it on disk, where
 /// `current_exe` would name a path that is gone (`... (deleted)`) or a newer build.
+/// The path of this binary as other processes (a Slurm node) run it: `current_exe`, which
+/// must still be there.
+pub(crate) fn self_exe_path() -> Result<PathBuf> {
+    let p = std::env::current_exe().context("cannot find the d3d executable")?;
+    anyhow::ensure!(
+        p.is_file(),
+        "{}: the d3d executable is gone (rebuilt while this ran?)",
+        p.display()
+    );
+    Ok(p)
+}
+
 pub(crate) fn self_exe() -> Result<PathBuf> {
     let proc = Path::new("/proc/self/exe");
     if proc.exists() {

@@ -120,6 +120,8 @@ pub struct Sweep {
     pub(crate) jobs: Option<usize>,
     /// The sweep's own cost table (`costs`), before the built-in one.
     pub(crate) costs: Option<crate::costs::CostTable>,
+    /// The `[slurm]` table: sbatch settings of `--runner slurm`.
+    pub(crate) slurm: crate::slurm::SlurmOptions,
     pub(crate) tasks: Vec<Task>,
     pub(crate) algos: Vec<AlgoSpec>,
 }
@@ -150,6 +152,9 @@ pub struct SweepFile {
     /// A cost table of this machine, before the built-in one.
     #[serde(default)]
     pub costs: Option<String>,
+    /// sbatch settings for `--runner slurm` (its flags override them).
+    #[serde(default)]
+    pub slurm: Option<crate::slurm::SlurmOptions>,
     pub tasks: Vec<TaskFile>,
     pub algos: Vec<AlgoFile>,
 }
@@ -636,6 +641,7 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
         eval_seed,
         jobs,
         costs,
+        slurm: raw.slurm.unwrap_or_default(),
         tasks,
         algos,
     })
