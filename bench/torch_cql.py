@@ -15,6 +15,9 @@ Usage (run with the test-only reference Python, .deps/pyref/bin/python, which ha
       (`grad.<d3d name>`) and every variable after the update (`after.<d3d name>`).
   torch_cql.py bench [--obs 11] [--act 3] [--batch 256,64] [--iters 30]
       ms per update on random data, one thread and two.
+  torch_cql.py train --dataset FILE.hdf5 [--steps 5000] [--batch 64] [--seed 0]
+      CQL on a dataset with CORL's data handling, a JSON line of mean Q(s, a), losses and α
+      every 1000 updates (to compare with a d3d run's metrics.jsonl).
 """
 import argparse
 import copy
@@ -89,11 +92,27 @@ def linear_names(prefix, seq):
     return out
 
 
+def corl_init(seq, orthogonal):
+    """CORL's init_module_weights: hidden layers orthogonal (gain √2, zero bias) when
+    `orthogonal`, else PyTorch's default; the last layer orthogonal (gain 1e-2) or
+    Xavier-uniform (gain 1e-2), zero bias."""
+    linears = [m for m in seq if isinstance(m, nn.Linear)]
+    for m in linears[:-1] if orthogonal else []:
+        nn.init.orthogonal_(m.weight, gain=math.sqrt(2))
+        nn.init.constant_(m.bias, 0.0)
+    last = linears[-1]
+    (nn.init.orthogonal_ if orthogonal else nn.init.xavier_uniform_)(last.weight, gain=1e-2)
+    nn.init.constant_(last.bias, 0.0)
+
+
 class Cql:
     def __init__(self, obs, act, actor_hidden, critic_hidden, args):
         self.args = args
         self.actor = Actor(obs, act, actor_hidden)
         self.q1, self.q2 = QFunction(obs, act, critic_hidden), QFunction(obs, act, critic_hidden)
+        corl_init(self.actor.base_network, False)
+        corl_init(self.q1.network, True)
+        corl_init(self.q2.network, True)
         self.t1, self.t2 = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.log_alpha = nn.Parameter(torch.tensor(0.0))
         self.target_entropy = -float(act)
@@ -236,10 +255,42 @@ def bench(args):
     print(json.dumps({"torch": torch.__version__, "obs": args.obs, "act": args.act, "results": res}))
 
 
+def train(args):
+    """CQL on a D4RL-layout HDF5 file with CORL's data handling (qlearning_dataset pairs,
+    states normalized by mean and std + 1e-3), printing the mean Q(s, a) of the data and the
+    losses every 1000 updates: the trajectory d3d's metrics.jsonl logs, for comparison."""
+    import h5py
+    import numpy as np
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    f = h5py.File(args.dataset, "r")
+    obs, act = f["observations"][:], f["actions"][:]
+    rew, term, tout = f["rewards"][:], f["terminals"][:], f["timeouts"][:]
+    keep = np.array([i for i in range(len(rew) - 1) if term[i] or not tout[i]])
+    s, a, r, s2, d = obs[keep], act[keep], rew[keep], obs[keep + 1], term[keep].astype(np.float32)
+    mean, std = s.mean(0), s.std(0) + 1e-3
+    t = lambda x: torch.tensor(x, dtype=torch.float32)
+    s, s2, a, r, d = t((s - mean) / std), t((s2 - mean) / std), t(a), t(r), t(d)
+    cql = Cql(s.shape[1], a.shape[1], [256] * 3, [256] * 3, args)
+    n, A, B = 10, a.shape[1], args.batch
+    for step in range(1, args.steps + 1):
+        idx = torch.randint(0, len(r), (B,))
+        b = {"obs": s[idx], "actions": a[idx], "rewards": r[idx], "next_obs": s2[idx], "dones": d[idx],
+             "pi": torch.randn(B, A), "next": torch.randn(B, A), "random": torch.rand(B, n, A) * 2 - 1,
+             "current": torch.randn(B, n, A), "next_n": torch.randn(B, n, A)}
+        losses = cql.update(b)
+        if step % 1000 == 0:
+            with torch.no_grad():
+                q = cql.q1(b["obs"], b["actions"]).mean().item()
+            print(json.dumps({"step": step, "q/data": q, "loss/q": 0.5 * (losses["loss.q1"] + losses["loss.q2"]).item(),
+                              "loss/cql": 0.5 * (losses["loss.cql1"] + losses["loss.cql2"]).item(),
+                              "alpha": cql.log_alpha.exp().item()}), flush=True)
+
+
 def main():
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("update", "bench"):
+    for name in ("update", "bench", "train"):
         s = sub.add_parser(name)
         s.add_argument("--gamma", type=float, default=0.99)
         s.add_argument("--tau", type=float, default=5e-3)
@@ -252,13 +303,18 @@ def main():
             s.add_argument("--weights", required=True)
             s.add_argument("--inputs", required=True)
             s.add_argument("--out", required=True)
+        elif name == "train":
+            s.add_argument("--dataset", required=True)
+            s.add_argument("--steps", type=int, default=5000)
+            s.add_argument("--batch", type=int, default=64)
+            s.add_argument("--seed", type=int, default=0)
         else:
             s.add_argument("--obs", type=int, default=11)
             s.add_argument("--act", type=int, default=3)
             s.add_argument("--batch", default="256,64")
             s.add_argument("--iters", type=int, default=30)
     args = p.parse_args()
-    update(args) if args.cmd == "update" else bench(args)
+    {"update": update, "bench": bench, "train": train}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -190,6 +190,25 @@ fn check_dataset(req: &TrainRequest) -> Result<()> {
         .map_err(|e| AlgoError::input(format!("{}: {e}", file.display())))
 }
 
+/// The agent of the run folder `dir`, whatever algorithm made it ([`algo_of`]); a run trained
+/// on masked data (`--train-drop-rate`) says so in its report's `train_drop` key.
+pub fn load_run(dir: &Path, opts: &crate::evaluate::LoadOptions) -> Result<crate::LoadedAgent> {
+    let algo = algo_of(dir).map_err(|e| AlgoError::Context {
+        context: format!("--run {}", dir.display()),
+        error: Box::new(e),
+    })?;
+    let mut agent = algo.get().load_agent(dir, opts)?;
+    let record = std::fs::read_to_string(dir.join(DATASET_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str::<DatasetRecord>(&t).ok());
+    if let Some(d) = record.and_then(|r| r.train_drop) {
+        agent
+            .extra
+            .insert("train_drop".into(), serde_json::json!(d));
+    }
+    Ok(agent)
+}
+
 /// Refuses a folder that already holds a run of another algorithm than `algo` (`what` names
 /// the folder's flag, `wanted` what was asked for); an empty or new folder passes.
 pub fn check_folder_algo(dir: &Path, algo: Algo, what: &str, wanted: &str) -> Result<()> {

@@ -12,7 +12,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use d3d_algos::evaluate::{evaluate, EnvBinding, EvalProgress, EvalSpec, LoadOptions, LoadedAgent};
 use d3d_algos::policies::{resolve_policy, PolicyChoice};
-use d3d_algos::{algo_of, runtime};
+use d3d_algos::runtime;
 use d3d_core::{DropModel, Estimation, SettingResult};
 use d3d_mujoco::EnvOptions;
 use d3d_nn::diffusion::{Sampler, WarmStartConfig};
@@ -247,8 +247,7 @@ fn load(args: &EvalArgs, device: tch::Device) -> Result<LoadedAgent> {
         warm_start: args.warm_start.map(|WarmStartArg(w)| w),
     };
     if let Some(dir) = &args.run {
-        let algo = algo_of(dir).with_context(|| format!("--run {}", dir.display()))?;
-        return Ok(algo.get().load_agent(dir, &opts)?);
+        return Ok(d3d_algos::registry::load_run(dir, &opts)?);
     }
     opts.no_planner_options("the --policy agents have no planner")?;
     let env_guess = args.env.clone().unwrap_or_else(|| "Hopper-v4".into());

@@ -157,6 +157,23 @@ fn train_drop_rate_masks_the_training_data() {
             "3",
         ],
     ));
+    let json = dir.path().join("masked.json");
+    ok(&d3d(&[
+        "eval",
+        "--run",
+        s(&run),
+        "--drop-rates",
+        "0.4",
+        "--episodes",
+        "1",
+        "--json",
+        s(&json),
+    ]));
+    assert_eq!(
+        read_json(&json)["train_drop"],
+        rec["train_drop"],
+        "the report says so"
+    );
     fails(
         &train(s(&data), s(&run), "80", &["--resume"]),
         "was trained with --train-drop-rate 0.4 (seed 3)",
