@@ -3,8 +3,8 @@
 # munge where they are missing (root; Debian's package registry), starts munged, slurmctld and
 # slurmd as a one-node cluster on this host (a generated slurm.conf: no cgroups, no
 # accounting), then:
-#   1. runs a small grid with the local runner and the same grid through `--runner slurm`
-#      (one array task per cell), and checks that the two tables are the same;
+#   1. runs sweeps/smoke.toml with the local runner and through `--runner slurm` (one array
+#      task per cell), and checks that the two tables are the same;
 #   2. submits a longer training cell, cancels its array task (`scancel`) after its first
 #      checkpoint, resubmits, and checks that the cell resumed from that checkpoint (its
 #      training's start event in sweep.jsonl) and ends with results;
@@ -105,40 +105,19 @@ wait_queue() {
 # --- 1. the same grid, local and Slurm -----------------------------------------------------
 cd "$T"
 "$D3D" collect --env Hopper-v4 --policy random --transitions 2000 --seed 0 --out data.hdf5 > /dev/null
+# sweeps/smoke.toml with its `out` and dataset replaced
 grid() {
-    cat <<EOF
-out = "$1"
-drop_rates = [0.0, 0.5]
-seeds = [0, 1]
-episodes = 2
-jobs = 2
-[[tasks]]
-env = "Hopper-v4"
-datasets = { random = "data.hdf5" }
-[[algos]]
-label = "D3D"
-algo = "d3d"
-preset = "tiny"
-steps = 200
-estimation = ["iterative", "direct"]
-[[algos]]
-label = "BC"
-algo = "bc"
-preset = "tiny"
-[[algos]]
-label = "TD3"
-algo = "td3"
-policy = "expert"
-EOF
+    sed -e "s|^out = .*|out = \"$1\"|" -e 's|data/smoke-hopper-random.hdf5|data.hdf5|' \
+        "$ROOT/sweeps/smoke.toml"
 }
 grid local > local.toml
 grid slurm > slurm.toml
 "$D3D" sweep --config local.toml > local.out
 "$D3D" sweep --config slurm.toml --runner slurm --dry-run > script.txt
-grep -q '^#SBATCH --array=0-4$' script.txt || fail "the dry run's script: $(cat script.txt)"
+grep -q '^#SBATCH --array=0-6$' script.txt || fail "the dry run's script: $(cat script.txt)"
 [ ! -e slurm/sweep.jsonl ] || fail "--dry-run submitted"
 "$D3D" sweep --config slurm.toml --runner slurm --time 00:20:00 | tee submit.out
-grep -q '^submitted job [0-9]*: 5 array tasks' submit.out || fail "submit: $(cat submit.out)"
+grep -q '^submitted job [0-9]*: 7 array tasks' submit.out || fail "submit: $(cat submit.out)"
 # a second submit while the array is queued or running submits nothing again
 "$D3D" sweep --config slurm.toml --runner slurm > again.out
 grep -q 'nothing to submit\|^submitted' again.out || fail "resubmit: $(cat again.out)"
@@ -147,7 +126,7 @@ if grep -q '^submitted' again.out; then fail "a queued cell was submitted twice:
 grep -qE '^(pending|running) ' status-running.out || fail "status while queued: $(cat status-running.out)"
 wait_queue 900
 "$D3D" sweep --config slurm.toml --status | tee status.out
-grep -q '^5 cells: 5 done$' status.out || fail "status after the array: $(cat status.out)"
+grep -q '^7 cells: 7 done$' status.out || fail "status after the array: $(cat status.out)"
 "$D3D" sweep --config slurm.toml --report > /dev/null
 # the tables, without the header lines that name the sweep file
 tables() { grep '^|' "$1/results.md"; }
@@ -180,7 +159,8 @@ scancel "$(squeue -h -o %i | head -1 | cut -d_ -f1)"
 wait_queue 60
 [ ! -f "long/$CELL/results.json" ] || fail "the cancelled cell finished before it was cancelled"
 step=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$state")
-"$D3D" sweep --config long.toml --status | grep -q "^partial" || fail "cancelled cell not partial"
+# partial, or failed where the sweep process saw its trainer killed before it was killed itself
+"$D3D" sweep --config long.toml --status | grep -qE "^(partial|failed) " || fail "cancelled cell: $("$D3D" sweep --config long.toml --status)"
 "$D3D" sweep --config long.toml --runner slurm > /dev/null
 wait_queue 900
 [ -f "long/$CELL/results.json" ] || fail "the resubmitted cell has no results: $(tail -3 long/$CELL/train.log)"
