@@ -99,7 +99,7 @@ pub struct CqlConfig {
 
 impl CqlConfig {
     /// `paper`: CORL's CQL (1M steps); `cpu`: the same algorithm and networks with batch 64
-    /// and 100k steps (55 ms an update on one core: about 1.5 h); `tiny`: tests.
+    /// and 100k steps (55 ms an update on one core: about 1.6 h); `tiny`: tests.
     pub fn preset(preset: Preset, env: &str) -> Self {
         let (hidden, batch_size, n_actions, train_steps, log_every, checkpoint_every) = match preset
         {
