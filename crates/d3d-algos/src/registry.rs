@@ -13,7 +13,7 @@ use d3d_core::Dataset;
 pub use crate::algorithm::{
     Algo, Algorithm, ConfigChoice, TrainDrop, TrainProgress, TrainRequest, TrainSummary,
 };
-use crate::{algos, AlgoError, Result};
+use crate::{algos, AlgoError, Context, Result};
 
 impl Algo {
     /// The algorithm's implementation.
@@ -193,10 +193,7 @@ fn check_dataset(req: &TrainRequest) -> Result<()> {
 /// The agent of the run folder `dir`, whatever algorithm made it ([`algo_of`]); a run trained
 /// on masked data (`--train-drop-rate`) says so in its report's `train_drop` key.
 pub fn load_run(dir: &Path, opts: &crate::evaluate::LoadOptions) -> Result<crate::LoadedAgent> {
-    let algo = algo_of(dir).map_err(|e| AlgoError::Context {
-        context: format!("--run {}", dir.display()),
-        error: Box::new(e),
-    })?;
+    let algo = algo_of(dir).context_with(|| format!("--run {}", dir.display()))?;
     let mut agent = algo.get().load_agent(dir, opts)?;
     let record = std::fs::read_to_string(dir.join(DATASET_FILE))
         .ok()

@@ -59,14 +59,8 @@ impl Normalizer {
             |j: usize| -> Vec<f64> { (0..n).map(|i| f64::from(data[i * dim + j])).collect() };
         match kind {
             NormalizerKind::Gaussian => {
-                let (mut mean, mut std) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
-                for j in 0..dim {
-                    let c = column(j);
-                    let m = c.iter().sum::<f64>() / n.max(1) as f64;
-                    let v = c.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n.max(1) as f64;
-                    mean.push(m);
-                    std.push(v.sqrt().max(1e-6));
-                }
+                let (mean, std) = mean_std(data, dim);
+                let std = std.into_iter().map(|s| s.max(1e-6)).collect();
                 Self::Gaussian { mean, std }
             }
             NormalizerKind::Limits => {
@@ -172,6 +166,20 @@ impl Normalizer {
 }
 
 /// Piecewise-linear interpolation of (xs → ys), clamped at the ends (numpy's `interp`).
+/// Per dimension of `data` (rows of `dim`): the mean and the population standard deviation.
+pub fn mean_std(data: &[f32], dim: usize) -> (Vec<f64>, Vec<f64>) {
+    let n = data.len().checked_div(dim).unwrap_or(0);
+    let count = n.max(1) as f64;
+    (0..dim)
+        .map(|j| {
+            let column = || (0..n).map(|i| f64::from(data[i * dim + j]));
+            let m = column().sum::<f64>() / count;
+            let v = column().map(|x| (x - m).powi(2)).sum::<f64>() / count;
+            (m, v.sqrt())
+        })
+        .unzip()
+}
+
 fn interp(x: f64, xs: &[f64], ys: &[f64]) -> f64 {
     let n = xs.len();
     if n == 0 {

@@ -19,7 +19,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use d3d_core::dataset::Dataset;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
@@ -30,7 +30,7 @@ use crate::checkpoint;
 use crate::d3d::Preset;
 use crate::policy::{read_meta, write_meta, PolicyMeta};
 use crate::run::RunFolder;
-use crate::training::{run_err, TrainError};
+use crate::training::{run_err, uniform_rows, TrainError};
 use crate::NnError;
 
 /// The `algo` tag of a BC run folder's `config.toml`.
@@ -265,10 +265,7 @@ pub fn train_bc(
     let (mut sum, mut n_sum) = (0.0, 0usize);
     let mut t_log = Instant::now();
     while model.step() < cfg.train_steps {
-        let idx: Vec<i64> = (0..cfg.batch_size)
-            .map(|_| rng.random_range(0..n) as i64)
-            .collect();
-        let idx = Tensor::from_slice(&idx).to_device(device);
+        let idx = uniform_rows(&mut rng, n, cfg.batch_size, device);
         let loss = model.train_step(
             &obs.index_select(0, &idx),
             &act.index_select(0, &idx),

@@ -29,7 +29,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use d3d_core::dataset::Dataset;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init, Module};
 use tch::{Device, Kind, Tensor};
@@ -39,7 +39,7 @@ use crate::checkpoint;
 use crate::mlp::Mlp;
 use crate::policy::{write_meta, PolicyMeta};
 use crate::run::RunFolder;
-use crate::training::{run_err, soft_update, step_seed, TrainError};
+use crate::training::{run_err, soft_update, step_seed, uniform_rows, TrainError};
 use crate::{NnError, Preset};
 
 /// The `algo` tag of a CQL run folder's `config.toml`.
@@ -504,11 +504,10 @@ impl CqlModel {
     fn losses(&self, b: &CqlBatch, noise: &CqlNoise) -> (Tensor, Tensor, Tensor, CqlLosses) {
         let a = self.act_dim as f64;
         let (new_u, log_pi) = self.actor.sample(&b.obs, &noise.pi);
-        let alpha = self.log_alpha.exp();
         // target entropy −A
         let alpha_loss = -(&self.log_alpha * (log_pi.detach() - a)).mean(Kind::Float);
-        let alpha_d = alpha.detach();
-        let policy_loss = (&alpha_d * &log_pi - self.critic.min(&b.obs, &new_u)).mean(Kind::Float);
+        let alpha = self.log_alpha.exp().detach();
+        let policy_loss = (&alpha * &log_pi - self.critic.min(&b.obs, &new_u)).mean(Kind::Float);
 
         let (q1, q2) = self.critic.both(&b.obs, &b.actions);
         let (target, ood_u) = tch::no_grad(|| {
@@ -541,7 +540,7 @@ impl CqlModel {
         let stats = CqlLosses {
             policy: v(&policy_loss),
             alpha_loss: v(&alpha_loss),
-            alpha: v(&alpha_d),
+            alpha: v(&alpha),
             q1: v(&q1_loss),
             q2: v(&q2_loss),
             cql1: v(&cql1),
@@ -696,25 +695,11 @@ pub struct Transitions {
 
 /// The state mean and std (+ 1e-3, population std) over the rows of `obs` [N·dim].
 pub fn state_stats(obs: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
-    let n = (obs.len() / dim.max(1)).max(1) as f64;
-    let mut mean = vec![0f64; dim];
-    for row in obs.chunks(dim) {
-        for (m, x) in mean.iter_mut().zip(row) {
-            *m += *x as f64;
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= n);
-    let mut var = vec![0f64; dim];
-    for row in obs.chunks(dim) {
-        for ((v, x), m) in var.iter_mut().zip(row).zip(&mean) {
-            *v += (*x as f64 - m).powi(2);
-        }
-    }
-    let std = var
-        .iter()
-        .map(|v| ((v / n).sqrt() + STD_EPS) as f32)
-        .collect();
-    (mean.iter().map(|m| *m as f32).collect(), std)
+    let (mean, std) = d3d_core::sequence::mean_std(obs, dim);
+    (
+        mean.iter().map(|m| *m as f32).collect(),
+        std.iter().map(|s| (s + STD_EPS) as f32).collect(),
+    )
 }
 
 impl Transitions {
@@ -877,10 +862,7 @@ pub fn train_cql(
     let mut t_log = Instant::now();
     while model.step() < cfg.train_steps {
         tch::manual_seed(step_seed(STEP_SALT, cfg.seed, model.step()));
-        let idx: Vec<i64> = (0..cfg.batch_size)
-            .map(|_| rng.random_range(0..data.len()) as i64)
-            .collect();
-        let batch = data.batch(&Tensor::from_slice(&idx).to_device(device));
+        let batch = data.batch(&uniform_rows(&mut rng, data.len(), cfg.batch_size, device));
         let l = model.update(&batch);
         sum.add(&l);
         let step = model.step();

@@ -67,6 +67,17 @@ pub(crate) fn step_seed(salt: u64, seed: u64, step: usize) -> i64 {
     (seed.wrapping_mul(salt) ^ step as u64) as i64 & i64::MAX
 }
 
+/// `batch` row indices drawn uniformly from 0..n by `rng`, as a tensor on `device`.
+pub(crate) fn uniform_rows(
+    rng: &mut impl rand::Rng,
+    n: usize,
+    batch: usize,
+    device: tch::Device,
+) -> tch::Tensor {
+    let idx: Vec<i64> = (0..batch).map(|_| rng.random_range(0..n) as i64).collect();
+    tch::Tensor::from_slice(&idx).to_device(device)
+}
+
 /// target ← τ·source + (1 − τ)·target, variable by variable (matched by name).
 pub fn soft_update(target: &mut nn::VarStore, source: &nn::VarStore, tau: f64) {
     let src = source.variables();
