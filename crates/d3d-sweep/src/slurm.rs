@@ -152,21 +152,67 @@ fn need(program: &str) -> Result<PathBuf> {
         })
 }
 
-/// The array tasks recorded in `sweep.jsonl`: cell name → (job id, array index) of its latest
-/// submission.
-pub(crate) fn submitted(sw: &Sweep) -> HashMap<String, (String, usize)> {
-    let mut out = HashMap::new();
-    let Ok(text) = std::fs::read_to_string(sw.out.join("sweep.jsonl")) else {
-        return out;
-    };
-    for e in text.lines().filter_map(EventLine::parse) {
-        if let Event::Submit { job, cells, .. } = e.event {
-            for (i, c) in cells.into_iter().enumerate() {
-                out.insert(c, (job.clone(), i));
+/// What `sweep.jsonl` and Slurm say of a sweep's cells: one read of the log, one query of
+/// Slurm.
+struct Submissions {
+    /// Cell → the array task of its latest submission, `<job>_<index>`.
+    tasks: HashMap<String, String>,
+    /// Array task → Slurm's state ([`task_states`]).
+    states: HashMap<String, String>,
+    /// Cells whose last logged event is a failure → its error.
+    failures: HashMap<String, String>,
+}
+
+impl Submissions {
+    fn read(sw: &Sweep) -> Self {
+        let mut tasks = HashMap::new();
+        let mut last_failed: HashMap<String, Option<String>> = HashMap::new();
+        let text = std::fs::read_to_string(sw.out.join("sweep.jsonl")).unwrap_or_default();
+        for e in text.lines().filter_map(EventLine::parse) {
+            match (e.cell, e.event) {
+                (_, Event::Submit { job, cells, .. }) => {
+                    for (i, c) in cells.into_iter().enumerate() {
+                        tasks.insert(c, format!("{job}_{i}"));
+                    }
+                }
+                (Some(cell), Event::Failed { error, .. }) => {
+                    last_failed.insert(cell, Some(error));
+                }
+                (Some(cell), _) => {
+                    last_failed.insert(cell, None);
+                }
+                (None, _) => {}
             }
         }
+        let mut jobs: Vec<&str> = tasks
+            .values()
+            .filter_map(|t: &String| t.split('_').next())
+            .collect();
+        jobs.sort_unstable();
+        jobs.dedup();
+        let states = task_states(&jobs);
+        let failures = last_failed
+            .into_iter()
+            .filter_map(|(c, f)| f.map(|f| (c, f)))
+            .collect();
+        Self {
+            tasks,
+            states,
+            failures,
+        }
     }
-    out
+
+    /// The cell's latest array task.
+    fn task(&self, cell: &str) -> Option<&str> {
+        self.tasks.get(cell).map(String::as_str)
+    }
+
+    /// Slurm's state of the cell's latest array task.
+    fn state(&self, cell: &str) -> Option<&str> {
+        self.task(cell)
+            .and_then(|t| self.states.get(t))
+            .map(String::as_str)
+    }
 }
 
 /// The states Slurm reports for array tasks, `"<job>_<index>"` → state (`PENDING`,
@@ -224,24 +270,13 @@ pub(crate) fn submit(
     dry_run: bool,
 ) -> Result<()> {
     let sbatch = if dry_run { None } else { Some(need("sbatch")?) };
-    let recorded = submitted(sw);
-    let jobs: Vec<&str> = {
-        let mut j: Vec<&str> = recorded.values().map(|(j, _)| j.as_str()).collect();
-        j.sort_unstable();
-        j.dedup();
-        j
-    };
-    let states = task_states(&jobs);
+    let subs = Submissions::read(sw);
     let mut todo: Vec<&str> = Vec::new();
     for c in cells {
         if matches!(status(sw, c), Status::Done) {
             continue;
         }
-        let queued = recorded
-            .get(&c.name)
-            .and_then(|(j, i)| states.get(&format!("{j}_{i}")))
-            .filter(|s| active(s));
-        match queued {
+        match subs.state(&c.name).filter(|s| active(s)) {
             Some(state) => println!("skip {} ({} in Slurm)", c.name, state.to_lowercase()),
             None => todo.push(&c.name),
         }
@@ -310,22 +345,15 @@ pub(crate) fn submit(
 /// `d3d sweep --status`: each cell as done, running, pending, failed, partial or to do, from
 /// the results on disk, `sweep.jsonl` and, for submitted cells, Slurm.
 pub(crate) fn print_status(sw: &Sweep, cells: &[Cell]) {
-    let recorded = submitted(sw);
-    let mut jobs: Vec<&str> = recorded.values().map(|(j, _)| j.as_str()).collect();
-    jobs.sort_unstable();
-    jobs.dedup();
-    let states = task_states(&jobs);
-    let last_failure = last_failures(sw);
+    let subs = Submissions::read(sw);
     let mut counts: Vec<(&'static str, usize)> = Vec::new();
     println!("{:<10} {:<16} cell", "status", "slurm task");
     for c in cells {
-        let task = recorded.get(&c.name).map(|(j, i)| format!("{j}_{i}"));
-        let slurm = task.as_ref().and_then(|t| states.get(t));
-        let word = match (status(sw, c), slurm.map(String::as_str)) {
+        let word = match (status(sw, c), subs.state(&c.name)) {
             (Status::Done, _) => "done",
             (_, Some("RUNNING" | "COMPLETING" | "CONFIGURING")) => "running",
             (_, Some(s)) if active(s) => "pending",
-            _ if last_failure.contains_key(&c.name) => "failed",
+            _ if subs.failures.contains_key(&c.name) => "failed",
             (Status::Partial { .. }, _) => "partial",
             (Status::Todo, _) => "to do",
         };
@@ -333,37 +361,18 @@ pub(crate) fn print_status(sw: &Sweep, cells: &[Cell]) {
             Some((_, n)) => *n += 1,
             None => counts.push((word, 1)),
         }
-        let detail = match (word, last_failure.get(&c.name)) {
+        let detail = match (word, subs.failures.get(&c.name)) {
             ("failed", Some(e)) => format!("  ({e})"),
             _ => String::new(),
         };
         println!(
             "{word:<10} {:<16} {}{detail}",
-            task.as_deref().unwrap_or("-"),
+            subs.task(&c.name).unwrap_or("-"),
             c.name
         );
     }
     let summary: Vec<String> = counts.iter().map(|(w, n)| format!("{n} {w}")).collect();
     println!("{} cells: {}", cells.len(), summary.join(", "));
-}
-
-/// Cells whose last event in `sweep.jsonl` is a failure, with its error.
-fn last_failures(sw: &Sweep) -> HashMap<String, String> {
-    let mut last: HashMap<String, Option<String>> = HashMap::new();
-    let Ok(text) = std::fs::read_to_string(sw.out.join("sweep.jsonl")) else {
-        return HashMap::new();
-    };
-    for e in text.lines().filter_map(EventLine::parse) {
-        let Some(cell) = e.cell else { continue };
-        let failed = match e.event {
-            Event::Failed { error, .. } => Some(error),
-            _ => None,
-        };
-        last.insert(cell, failed);
-    }
-    last.into_iter()
-        .filter_map(|(c, f)| f.map(|f| (c, f)))
-        .collect()
 }
 
 #[cfg(test)]
