@@ -9,25 +9,8 @@ mod common;
 use common::*;
 
 fn train(data: &str, out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
-    d3d(&[
-        &[
-            "train",
-            "--algo",
-            "bc",
-            "--env",
-            "Hopper-v4",
-            "--dataset",
-            data,
-            "--preset",
-            "tiny",
-            "--steps",
-            steps,
-            "--out",
-            out,
-        ][..],
-        extra,
-    ]
-    .concat())
+    let tiny = ["--preset", "tiny", "--steps", steps];
+    train_hopper("bc", data, out, &[&tiny[..], extra].concat())
 }
 
 #[test]
@@ -104,18 +87,7 @@ fn bc_run_is_a_policy_and_resumes_exactly() {
         "BC run",
     );
     fails(
-        &d3d(&[
-            "train",
-            "--algo",
-            "dt",
-            "--env",
-            "Hopper-v4",
-            "--dataset",
-            s(&data),
-            "--out",
-            s(&whole),
-            "--resume",
-        ]),
+        &train_hopper("dt", s(&data), s(&whole), &["--resume"]),
         "holds a BC run",
     );
     fails(&train(s(&data), s(&whole), "200", &[]), "--resume");

@@ -7,22 +7,8 @@ mod common;
 use common::*;
 
 fn train(data: &str, out: &str, steps: &str, extra: &[&str]) -> std::process::Output {
-    let args = [
-        "train",
-        "--algo",
-        "cql",
-        "--env",
-        "Hopper-v4",
-        "--dataset",
-        data,
-        "--preset",
-        "tiny",
-        "--steps",
-        steps,
-        "--out",
-        out,
-    ];
-    d3d(&[&args[..], extra].concat())
+    let tiny = ["--preset", "tiny", "--steps", steps];
+    train_hopper("cql", data, out, &[&tiny[..], extra].concat())
 }
 
 #[test]
@@ -82,38 +68,18 @@ fn cql_run_resumes_exactly_and_evaluates_as_its_policy_file() {
         &d3d(&["eval", "--run", s(&whole), "--sampler", "ddpm"]),
         "CQL run",
     );
-    let other = |algo: &str| {
-        d3d(&[
-            "train",
-            "--algo",
-            algo,
-            "--env",
-            "Hopper-v4",
-            "--dataset",
-            s(&data),
-            "--out",
-            s(&whole),
-            "--resume",
-        ])
-    };
+    let other = |algo: &str| train_hopper(algo, s(&data), s(&whole), &["--resume"]);
     fails(&other("bc"), "holds a CQL run");
     fails(&other("d3d"), "holds a CQL run");
     let cfg = dir.path().join("bad.toml");
     let text = std::fs::read_to_string(whole.join("config.toml")).expect("config");
     std::fs::write(&cfg, text.replace("cql_alpha = 10.0", "cql_alpha = -1.0")).expect("cfg");
-    let bad = d3d(&[
-        "train",
-        "--algo",
+    let bad = train_hopper(
         "cql",
-        "--env",
-        "Hopper-v4",
-        "--dataset",
         s(&data),
-        "--config",
-        s(&cfg),
-        "--out",
         s(&dir.path().join("bad")),
-    ]);
+        &["--config", s(&cfg)],
+    );
     fails(&bad, "cql_alpha must be a number ≥ 0");
     let err = String::from_utf8_lossy(&bad.stderr).to_string();
     assert_eq!(err.matches("cql_alpha").count(), 1, "said once: {err}");
@@ -197,22 +163,10 @@ fn train_drop_rate_masks_the_training_data() {
         "--train-drop-rate: drop rate must be in [0, 1), got 1.5",
     );
     for algo in ["d3d", "defog"] {
+        let out = dir.path().join(algo);
+        let flags = ["--preset", "tiny", "--train-drop-rate", "0.4"];
         fails(
-            &d3d(&[
-                "train",
-                "--algo",
-                algo,
-                "--env",
-                "Hopper-v4",
-                "--dataset",
-                s(&data),
-                "--preset",
-                "tiny",
-                "--out",
-                s(&dir.path().join(algo)),
-                "--train-drop-rate",
-                "0.4",
-            ]),
+            &train_hopper(algo, s(&data), s(&out), &flags),
             "does not train on a masked dataset",
         );
     }

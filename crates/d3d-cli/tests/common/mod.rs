@@ -58,3 +58,19 @@ pub fn random_hopper(dir: &Path, n: usize) -> std::path::PathBuf {
     ]));
     data
 }
+
+/// `d3d train --algo ALGO --env Hopper-v4 --dataset DATA --out OUT` followed by `extra`.
+pub fn train_hopper(algo: &str, data: &str, out: &str, extra: &[&str]) -> Output {
+    let args = [
+        "train",
+        "--algo",
+        algo,
+        "--env",
+        "Hopper-v4",
+        "--dataset",
+        data,
+        "--out",
+        out,
+    ];
+    d3d(&[&args[..], extra].concat())
+}
