@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use d3d_core::{
-    run_episodes, Agent, DropConfig, DropModel, EnvSpec, Estimation, FrameDrop, HoldLast,
+    run_episodes, Agent, DropConfig, DropModel, EnvError, EnvSpec, Estimation, FrameDrop, HoldLast,
     RandomAgent, SettingResult,
 };
 use d3d_mujoco::{EnvOptions, MujocoTask};
@@ -61,11 +61,20 @@ pub trait EvalAgent {
     fn estimations(&self) -> &[Estimation] {
         &[Estimation::Hold]
     }
+    /// Whether its actions depend on the delivered rewards (DT and DeFog: the return to go), so
+    /// a caller stepping it by hand must pass them.
+    fn reads_rewards(&self) -> bool {
+        false
+    }
     /// The env's action bounds, for an agent that clamps its actions to them.
     fn set_action_bounds(&mut self, _low: &[f32], _high: &[f32]) {}
-    /// The batched agent for one setting: `estimation` (one of [`Self::estimations`]), its
-    /// randomness drawn from `seed`, the setting's own.
-    fn setting(&mut self, estimation: Estimation, seed: u64) -> Result<&mut dyn Agent>;
+    /// Starts one setting: `estimation` (one of [`Self::estimations`]), its randomness drawn
+    /// from `seed`, the setting's own. Deterministic agents need nothing.
+    fn setting(&mut self, _estimation: Estimation, _seed: u64) -> Result<()> {
+        Ok(())
+    }
+    /// The batched agent of the current setting (its state carries over between calls).
+    fn agent(&mut self) -> &mut dyn Agent;
 }
 
 /// A deterministic agent that sees the last received observation at a dropped frame.
@@ -78,8 +87,8 @@ impl<A: Agent> Hold<A> {
 }
 
 impl<A: Agent> EvalAgent for Hold<A> {
-    fn setting(&mut self, _estimation: Estimation, _seed: u64) -> Result<&mut dyn Agent> {
-        Ok(&mut self.0)
+    fn agent(&mut self) -> &mut dyn Agent {
+        &mut self.0
     }
 }
 
@@ -196,8 +205,8 @@ impl EvalAgent for Dapg {
         self.0.inner.action_bounds = Some((low.to_vec(), high.to_vec()));
     }
 
-    fn setting(&mut self, _estimation: Estimation, _seed: u64) -> Result<&mut dyn Agent> {
-        Ok(&mut self.0)
+    fn agent(&mut self) -> &mut dyn Agent {
+        &mut self.0
     }
 }
 
@@ -205,8 +214,29 @@ impl EvalAgent for Dapg {
 struct RandomPlaceholder;
 
 impl EvalAgent for RandomPlaceholder {
-    fn setting(&mut self, _: Estimation, _: u64) -> Result<&mut dyn Agent> {
+    fn setting(&mut self, _: Estimation, _: u64) -> Result<()> {
         Err(AlgoError::input("the random agent was not bound to an env"))
+    }
+    fn agent(&mut self) -> &mut dyn Agent {
+        self
+    }
+}
+
+impl Agent for RandomPlaceholder {
+    fn reset(&mut self, _: &[u64], _: &[Vec<f64>]) -> std::result::Result<(), EnvError> {
+        Err(EnvError::Invalid(
+            "the random agent was not bound to an env".into(),
+        ))
+    }
+    fn act(
+        &mut self,
+        _: &[Option<Vec<f64>>],
+        _: &[f64],
+        _: &[bool],
+    ) -> std::result::Result<Vec<Vec<f32>>, EnvError> {
+        Err(EnvError::Invalid(
+            "the random agent was not bound to an env".into(),
+        ))
     }
 }
 
@@ -413,9 +443,10 @@ pub fn evaluate(
                 format!("{} {} μ={rate}", env.spec.id, agent.name)
             };
             progress.setting(&what);
-            let a = agent
+            agent
                 .agent
                 .setting(est, setting_seed(spec.seed, rate, est))?;
+            let a = agent.agent.agent();
             // at most MAX_BATCH envs exist at once, however many episodes are asked for
             let mut episodes = Vec::with_capacity(spec.episodes.min(MAX_BATCH));
             for chunk in seeds.chunks(MAX_BATCH) {

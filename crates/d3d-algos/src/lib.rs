@@ -8,6 +8,7 @@
 //! - [`evaluate`](mod@evaluate) — evaluation under the RDMDP frame-drop protocol as one call:
 //!   an [`EvalSpec`] and a [`LoadedAgent`] in, an [`EvalReport`] out.
 //! - [`report`] — [`EvalReport`], the results file every writer and reader shares.
+//! - [`collect`](mod@collect) — datasets made by rolling a policy out (`d3d collect`).
 //! - [`config`] — how a run's config is made from a preset, a config file or the run itself.
 //! - [`policies`] — the shipped policies (TD3 `expert` / `medium` per task) and policy files.
 //! - [`runtime`] — process settings: MKL's pinned code path, `--device` strings.
@@ -15,6 +16,7 @@
 
 pub mod algorithm;
 pub mod algos;
+pub mod collect;
 pub mod config;
 pub mod evaluate;
 pub mod policies;

@@ -3,8 +3,9 @@
 //! `set_state` (copy qpos/qvel, then `mj_forward`), `do_simulation` (set ctrl, `mj_step` ×
 //! frame_skip, then `mj_rnePostConstraint` so `cfrc_ext` is filled), `dt = timestep · frame_skip`.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Once};
+use std::sync::{Arc, Once, RwLock};
 
 use d3d_core::EnvError;
 use mujoco_rs::prelude::*;
@@ -31,8 +32,31 @@ pub fn assets_dir() -> PathBuf {
     built
 }
 
-/// Full path of a model file under [`assets_dir`], e.g. `gymnasium/hopper.xml`.
+/// Model folders set by the embedding program, keyed by the first component of a model's
+/// path (`gymnasium`, `gymnasium_robotics`).
+static ROOTS: RwLock<BTreeMap<String, PathBuf>> = RwLock::new(BTreeMap::new());
+
+/// Takes the models under `prefix` (the first component of their paths, e.g. `gymnasium`)
+/// from `dir` instead of [`assets_dir`]: the Python package points them at the installed
+/// gymnasium's own files. `$D3D_ASSETS`, when set, still wins.
+pub fn set_asset_root(prefix: &str, dir: PathBuf) {
+    ROOTS
+        .write()
+        .unwrap_or_else(|e| e.into_inner())
+        .insert(prefix.to_string(), dir);
+}
+
+/// Full path of a model file, e.g. `gymnasium/hopper.xml`: under `$D3D_ASSETS` when set, else
+/// under the folder [`set_asset_root`] gave its first component, else under [`assets_dir`].
 pub fn asset_path(rel: &str) -> PathBuf {
+    if std::env::var_os("D3D_ASSETS").is_none() {
+        if let Some((prefix, rest)) = rel.split_once('/') {
+            let roots = ROOTS.read().unwrap_or_else(|e| e.into_inner());
+            if let Some(dir) = roots.get(prefix) {
+                return dir.join(rest);
+            }
+        }
+    }
     assets_dir().join(rel)
 }
 

@@ -156,11 +156,15 @@ impl EvalAgent for D3dEval {
         self.0.planner.action_bounds = Some((low.to_vec(), high.to_vec()));
     }
 
-    fn setting(&mut self, estimation: Estimation, seed: u64) -> Result<&mut dyn Agent> {
+    fn setting(&mut self, estimation: Estimation, seed: u64) -> Result<()> {
         self.0.estimation = estimation;
         // the sampler's noise comes from libtorch's generator, seeded per setting
         tch::manual_seed(seed as i64);
-        Ok(&mut self.0)
+        Ok(())
+    }
+
+    fn agent(&mut self) -> &mut dyn Agent {
+        &mut self.0
     }
 }
 

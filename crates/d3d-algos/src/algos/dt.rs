@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use d3d_core::{Agent, Estimation};
+use d3d_core::Agent;
 use d3d_nn::dt::{DtAgent, DtConfig, DtModel};
 use d3d_nn::dt_train::train_dt;
 use d3d_nn::Preset;
@@ -153,7 +153,11 @@ impl Algorithm for Dt {
 struct DtEval(DtAgent);
 
 impl EvalAgent for DtEval {
-    fn setting(&mut self, _estimation: Estimation, _seed: u64) -> Result<&mut dyn Agent> {
-        Ok(&mut self.0)
+    fn reads_rewards(&self) -> bool {
+        true
+    }
+
+    fn agent(&mut self) -> &mut dyn Agent {
+        &mut self.0
     }
 }
