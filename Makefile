@@ -3,7 +3,7 @@
 CARGO ?= cargo
 export D3D_ASSETS ?= $(CURDIR)/.deps/assets
 
-.PHONY: all build build-cuda deps test-deps test test-slurm demo bench fmt clippy clean-deps
+.PHONY: all build build-cuda deps test-deps test test-slurm python demo bench fmt clippy clean-deps
 
 all: build
 
@@ -29,8 +29,15 @@ build-cuda: deps
 	RUSTFLAGS='-C link-arg=-Wl,--no-as-needed -C link-arg=-ltorch_cuda $(CUDA_RPATH)' \
 	$(CARGO) build --release --bin d3d --target $(CUDA_TARGET) --target-dir target/cuda
 
+# the Rust suite, then the Python package's (its wheel installed into .deps/pyref, pytest)
 test: build test-deps
-	D3D_PYREF=$(CURDIR)/.deps/pyref/bin/python $(CARGO) test --release --workspace
+	D3D_PYREF=$(CURDIR)/.deps/pyref/bin/python PYO3_PYTHON=$(CURDIR)/.deps/pyref/bin/python \
+		$(CARGO) test --release --workspace
+	bash scripts/python.sh test
+
+# The Python package: target/wheels/d3d-*.whl for $(PYTHON) (default python3), by maturin.
+python: deps
+	bash scripts/python.sh wheel
 
 # The Slurm runner against a real one-node Slurm on this host (installs Debian's slurm-wlm
 # and munge where missing, as root; a few minutes): scripts/slurm_test.sh.

@@ -10,7 +10,7 @@
 #   .deps/fonts/DejaVuSans.ttf                the figures' font, from the matplotlib wheel
 #   libhdf5-dev                              Debian package, for hdf5-metno
 #
-# Usage: scripts/deps.sh [build|test|cuda]   (cuda: .deps/libtorch-cuda, the full torch==2.13.0
+# Usage: scripts/deps.sh [build|test|cuda|python]   (python: maturin in .deps/maturin; cuda: .deps/libtorch-cuda, the full torch==2.13.0
 #                                       with its CUDA wheels, for `make build-cuda`)
 #        scripts/deps.sh [build|test]   (test also makes .deps/pyref, the test/bench-only Python
 #                                       reference: Gymnasium, minari, h5py and the full
@@ -157,5 +157,20 @@ if [ "$what" = test ]; then
             h5py minari numpy torch==2.13.0 >&2
         touch "$RV/.done"
     fi
+    # the Python package's tests (make test: scripts/python.sh test)
+    if [ ! -e "$RV/.pytest-done" ]; then
+        log "installing pytest and maturin into $RV"
+        "$RV/bin/pip" install -q pytest==9.2.0 maturin==1.16.0 >&2
+        touch "$RV/.pytest-done"
+    fi
+fi
+
+# --- maturin, which builds the Python wheel (make python) --------------------------------------
+if [ "$what" = python ] && [ ! -e "$DEPS/maturin/.done" ]; then
+    log "installing maturin into $DEPS/maturin"
+    rm -rf "$DEPS/maturin"
+    "$PY" -m venv "$DEPS/maturin"
+    "$DEPS/maturin/bin/pip" install -q maturin==1.16.0 >&2
+    touch "$DEPS/maturin/.done"
 fi
 log "ok"
