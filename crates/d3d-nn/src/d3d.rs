@@ -23,20 +23,22 @@ use d3d_core::sequence::{Normalizer, NormalizerKind, ReturnConfig, SequenceData}
 use d3d_core::EnvError;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use tch::nn::VarStore;
+use tch::nn::{self, VarStore};
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
 use crate::checkpoint;
+use crate::denoiser::{Backbone, Denoiser};
 use crate::diffusion::Temperature;
 use crate::diffusion::{
     BetaSchedule, Guidance, Inpaint, Prediction, SampleOpts, Sampler, SamplerConfig, WarmStart,
     WarmStartConfig,
 };
+use crate::dit::DitConfig;
 use crate::inverse::{InvDynConfig, InverseDynamics};
 pub use crate::preset::Preset;
 use crate::training::soft_update;
-use crate::unet::{TemporalUnet, UnetConfig};
+use crate::unet::UnetConfig;
 use crate::NnError;
 
 /// Everything that defines a D3D run (saved as the run's `config.toml`).
@@ -57,8 +59,15 @@ pub struct D3dConfig {
     /// or `x0` (Diffuser's locomotion setting), see [`crate::diffusion`]'s header.
     #[serde(default)]
     pub prediction: Prediction,
-    /// The noise model ε_θ.
+    /// The noise model's network: `unet` (DD's temporal U-Net, `[unet]`) or `transformer`
+    /// (DiffuserLite's small transformer, `[transformer]`); a config without the key is `unet`.
+    #[serde(default, skip_serializing_if = "Backbone::is_unet")]
+    pub backbone: Backbone,
+    /// The U-Net noise model ε_θ (used with `backbone = "unet"`).
     pub unet: UnetConfig,
+    /// The transformer noise model (with `backbone = "transformer"`; absent: its defaults).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<DitConfig>,
     /// The inverse dynamics f_φ.
     pub invdyn: InvDynConfig,
     /// Sampling at evaluation: guidance ω, temperature α, DDPM or DDIM.
@@ -137,8 +146,14 @@ pub struct CoarseConfig {
     pub stride: usize,
     /// States in a coarse plan, the current one included (DiffuserLite: 5).
     pub tokens: usize,
+    /// The coarse noise model's network, as the fine level's `backbone`.
+    #[serde(default, skip_serializing_if = "Backbone::is_unet")]
+    pub backbone: Backbone,
     /// The coarse noise model (its horizon is `tokens`).
     pub unet: UnetConfig,
+    /// The coarse transformer (with `backbone = "transformer"`; absent: its defaults).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer: Option<DitConfig>,
 }
 
 impl Preset {
@@ -169,7 +184,9 @@ impl Preset {
             history: 20,
             diffusion_steps: 200,
             prediction: Prediction::Epsilon,
+            backbone: Backbone::Unet,
             unet: UnetConfig::default(),
+            transformer: None,
             invdyn: InvDynConfig::default(),
             sampler: SamplerConfig::default(),
             normalizer: NormalizerKind::Cdf,
@@ -289,7 +306,10 @@ impl D3dConfig {
             ));
         }
         self.unet.validate()?;
-        self.unet.check_horizon(self.horizon as i64)?;
+        match self.backbone {
+            Backbone::Unet => self.unet.check_horizon(self.horizon as i64)?,
+            Backbone::Transformer => self.transformer.clone().unwrap_or_default().validate()?,
+        }
         self.sampler.validate()?;
         if self.diffusion_steps < 1 {
             return bad("diffusion steps K must be at least 1".into());
@@ -361,11 +381,29 @@ impl D3dConfig {
             k.unet
                 .validate()
                 .map_err(|e| NnError::Invalid(format!("coarse.{e}")))?;
-            k.unet
-                .check_horizon(k.tokens as i64)
-                .map_err(|e| NnError::Invalid(format!("coarse.{e} (coarse.tokens)")))?;
-            if self.sampler.guidance != Guidance::Plain && !k.unet.returns_condition {
-                return bad("classifier-free guidance needs coarse.unet.returns_condition".into());
+            let conditioned = match k.backbone {
+                Backbone::Unet => {
+                    k.unet
+                        .check_horizon(k.tokens as i64)
+                        .map_err(|e| NnError::Invalid(format!("coarse.{e} (coarse.tokens)")))?;
+                    k.unet.returns_condition
+                }
+                Backbone::Transformer => {
+                    let t = k.transformer.clone().unwrap_or_default();
+                    t.validate()
+                        .map_err(|e| NnError::Invalid(format!("coarse.{e}")))?;
+                    t.returns_condition
+                }
+            };
+            if self.sampler.guidance != Guidance::Plain && !conditioned {
+                return bad(format!(
+                    "classifier-free guidance needs coarse.{}.returns_condition",
+                    if k.backbone.is_unet() {
+                        "unet"
+                    } else {
+                        "transformer"
+                    }
+                ));
             }
         }
         Ok(())
@@ -559,13 +597,13 @@ pub struct D3dModel {
     pub cfg: D3dConfig,
     pub meta: ModelMeta,
     vs: VarStore,
-    unet: TemporalUnet,
+    unet: Denoiser,
     inv: InverseDynamics,
     ema_vs: VarStore,
-    ema_unet: TemporalUnet,
+    ema_unet: Denoiser,
     ema_inv: InverseDynamics,
-    /// The coarse level's U-Net and its EMA copy.
-    coarse: Option<(TemporalUnet, TemporalUnet)>,
+    /// The coarse level's noise model and its EMA copy.
+    coarse: Option<(Denoiser, Denoiser)>,
     opt: Adam,
     schedule: BetaSchedule,
 }
@@ -592,17 +630,38 @@ impl D3dModel {
         tch::manual_seed(cfg.seed as i64);
         let (obs, act) = (meta.obs_dim as i64, meta.act_dim as i64);
         let vs = VarStore::new(device);
-        let unet = TemporalUnet::new(&(vs.root() / "unet"), obs, &cfg.unet)?;
+        // the fine level's parameters: `unet.*` or `transformer.*`
+        let fine_net = |root: nn::Path| {
+            let name = if cfg.backbone.is_unet() {
+                "unet"
+            } else {
+                "transformer"
+            };
+            Denoiser::new(
+                &(root / name),
+                obs,
+                cfg.backbone,
+                &cfg.unet,
+                cfg.transformer.as_ref(),
+            )
+        };
+        let unet = fine_net(vs.root())?;
         let inv = InverseDynamics::new(vs.root() / "inv", obs, act, &cfg.invdyn)?;
         let mut ema_vs = VarStore::new(device);
-        let ema_unet = TemporalUnet::new(&(ema_vs.root() / "unet"), obs, &cfg.unet)?;
+        let ema_unet = fine_net(ema_vs.root())?;
         let ema_inv = InverseDynamics::new(ema_vs.root() / "inv", obs, act, &cfg.invdyn)?;
         // built after the fine networks, so a one-level model's weights are unchanged
+        let coarse_net = |root: nn::Path, k: &CoarseConfig| {
+            Denoiser::new(
+                &(root / "coarse"),
+                obs,
+                k.backbone,
+                &k.unet,
+                k.transformer.as_ref(),
+            )
+        };
         let coarse = match &cfg.coarse {
-            Some(k) => Some((
-                TemporalUnet::new(&(vs.root() / "coarse"), obs, &k.unet)?,
-                TemporalUnet::new(&(ema_vs.root() / "coarse"), obs, &k.unet)?,
-            )),
+            Some(k) => Some((coarse_net(vs.root(), k)?, coarse_net(ema_vs.root(), k)?)),
             None => None,
         };
         ema_vs.freeze();
@@ -624,16 +683,16 @@ impl D3dModel {
         })
     }
 
-    /// Trainable parameters: (U-Nets, inverse dynamics).
+    /// Trainable parameters: (noise models of every level, inverse dynamics).
     pub fn param_counts(&self) -> (usize, usize) {
         let mut unet = 0;
         let mut inv = 0;
         for (name, t) in self.vs.variables() {
             let n = t.numel();
-            if name.starts_with("unet.") || name.starts_with("coarse.") {
-                unet += n;
-            } else {
+            if name.starts_with("inv.") {
                 inv += n;
+            } else {
+                unet += n;
             }
         }
         (unet, inv)
@@ -826,7 +885,7 @@ impl D3dModel {
     /// One level's sampling with `unet` (EMA) under `inpaint`, guided as the config says.
     fn sample_level(
         &self,
-        unet: &TemporalUnet,
+        unet: &Denoiser,
         inpaint: &Inpaint,
         shape: [i64; 3],
         returns: &Tensor,

@@ -17,7 +17,9 @@ use d3d_nn::d3d::{
     TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
+use d3d_nn::denoiser::Backbone;
 use d3d_nn::diffusion::{Prediction, Sampler, WarmStartConfig};
+use d3d_nn::dit::DitConfig;
 use d3d_nn::unet::UnetConfig;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
@@ -91,11 +93,23 @@ fn linear_dataset(episodes: usize, seed: u64) -> (Dataset, [[f32; 3]; 3], [[f32;
 fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
     let _g = setup();
     for prediction in [Prediction::Epsilon, Prediction::X0] {
-        overfit_one_trajectory(prediction);
+        overfit_one_trajectory(prediction, Backbone::Unet);
+    }
+    overfit_one_trajectory(Prediction::X0, Backbone::Transformer);
+}
+
+/// The transformer of the overfitting tests: small, no condition dropout.
+fn small_transformer() -> DitConfig {
+    DitConfig {
+        d_model: 32,
+        heads: 4,
+        depth: 2,
+        condition_dropout: 0.0,
+        ..DitConfig::default()
     }
 }
 
-fn overfit_one_trajectory(prediction: Prediction) {
+fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone) {
     let h = 8i64;
     let mut cfg = tiny("Toy-v0");
     cfg.prediction = prediction;
@@ -105,6 +119,8 @@ fn overfit_one_trajectory(prediction: Prediction) {
         condition_dropout: 0.0,
         ..UnetConfig::default()
     };
+    cfg.backbone = backbone;
+    cfg.transformer = Some(small_transformer());
     cfg.diffusion_steps = 20;
     cfg.lr = 2e-3;
     cfg.ema_every = 1;
@@ -137,7 +153,10 @@ fn overfit_one_trajectory(prediction: Prediction) {
     for _ in 0..1500 {
         last = model.train_step(&batch).expect("step").diffusion;
     }
-    assert!(last < 0.05, "{prediction:?}: diffusion loss {last}");
+    assert!(
+        last < 0.05,
+        "{prediction:?} {backbone:?}: diffusion loss {last}"
+    );
     let hist = x.narrow(1, 0, cfg.history as i64);
     let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
     let returns = Tensor::full([4, 1], 0.5, (Kind::Float, Device::Cpu));
@@ -153,9 +172,12 @@ fn overfit_one_trajectory(prediction: Prediction) {
             .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, None, Some(1))
             .expect("sample");
         let err = (got - x.repeat([4, 1, 1])).abs().max().double_value(&[]);
-        eprintln!("{prediction:?} {sampler:?}: max error {err:.4}");
+        eprintln!("{prediction:?} {backbone:?} {sampler:?}: max error {err:.4}");
         // tolerance: 0.1 on a trajectory of amplitude 0.8 (DDPM keeps α-scaled noise)
-        assert!(err < 0.1, "{prediction:?} {sampler:?}: max error {err}");
+        assert!(
+            err < 0.1,
+            "{prediction:?} {backbone:?} {sampler:?}: max error {err}"
+        );
     }
 }
 
@@ -501,6 +523,8 @@ fn two_level(env: &str) -> D3dConfig {
         stride: 4,
         tokens: 6,
         unet: cfg.unet.clone(),
+        backbone: Default::default(),
+        transformer: None,
     });
     cfg
 }
@@ -511,6 +535,12 @@ fn two_level(env: &str) -> D3dConfig {
 #[test]
 fn two_level_model_overfits_one_trajectory_and_the_plan_follows_it() {
     let _g = setup();
+    two_level_overfit(Backbone::Unet);
+    two_level_overfit(Backbone::Transformer);
+}
+
+/// The two-level test with `backbone` on both levels.
+fn two_level_overfit(backbone: Backbone) {
     let mut cfg = two_level("Toy-v0");
     for u in [
         &mut cfg.unet,
@@ -522,6 +552,12 @@ fn two_level_model_overfits_one_trajectory_and_the_plan_follows_it() {
             condition_dropout: 0.0,
             ..UnetConfig::default()
         };
+    }
+    cfg.backbone = backbone;
+    cfg.transformer = Some(small_transformer());
+    if let Some(k) = cfg.coarse.as_mut() {
+        k.backbone = backbone;
+        k.transformer = Some(small_transformer());
     }
     cfg.prediction = Prediction::X0;
     cfg.diffusion_steps = 20;

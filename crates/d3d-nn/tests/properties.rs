@@ -54,6 +54,8 @@ proptest! {
             stride,
             tokens,
             unet: cfg.unet.clone(),
+            backbone: Default::default(),
+            transformer: None,
         });
         let Ok(()) = cfg.validate() else {
             return Ok(());
