@@ -68,15 +68,8 @@ impl Denoiser {
         force_dropout: bool,
         train: bool,
     ) -> Tensor {
-        let b = x.size()[0];
-        let opts = (Kind::Float, x.device());
         let p = self.condition_dropout();
-        let keep = match returns {
-            Some(_) if force_dropout => Tensor::zeros([b], opts),
-            Some(_) if train && p > 0.0 => Tensor::rand([b], opts).ge(p).to_kind(Kind::Float),
-            Some(_) => Tensor::ones([b], opts),
-            None => Tensor::zeros([b], opts),
-        };
+        let keep = return_mask(x, returns.is_some(), force_dropout, train, p);
         self.forward_masked(x, t, returns, &keep)
     }
 
@@ -97,16 +90,44 @@ impl Denoiser {
     /// The classifier-free guidance model: one call on 2·batch rows, the conditional pass
     /// first (see [`TemporalUnet::guided_eps`]).
     pub fn guided_eps<'a>(&'a self, returns: &Tensor) -> impl Fn(&Tensor, &Tensor) -> Tensor + 'a {
-        let b = returns.size()[0];
-        let returns2 = Tensor::cat(&[returns, returns], 0);
-        let dev = returns.device();
-        let keep = Tensor::cat(
-            &[
-                Tensor::ones([b], (Kind::Float, dev)),
-                Tensor::zeros([b], (Kind::Float, dev)),
-            ],
-            0,
-        );
+        let (returns2, keep) = guidance_batch(returns);
         move |x: &Tensor, t: &Tensor| self.forward_masked(x, t, Some(&returns2), &keep)
     }
+}
+
+/// The per-sample return mask of a forward pass on `x`'s batch: 0 for the unconditional pass
+/// (`force_dropout`, or no return), in training 1 with probability 1 − `dropout` (DD's
+/// Bernoulli mask), else 1.
+pub(crate) fn return_mask(
+    x: &Tensor,
+    has_returns: bool,
+    force_dropout: bool,
+    train: bool,
+    dropout: f64,
+) -> Tensor {
+    let b = x.size()[0];
+    let opts = (Kind::Float, x.device());
+    if !has_returns || force_dropout {
+        Tensor::zeros([b], opts)
+    } else if train && dropout > 0.0 {
+        Tensor::rand([b], opts).ge(dropout).to_kind(Kind::Float)
+    } else {
+        Tensor::ones([b], opts)
+    }
+}
+
+/// The returns and mask of a classifier-free guidance batch: `returns` twice, kept for the
+/// first half (the conditional pass), dropped for the second. returns: [batch, 1] ->
+/// ([2·batch, 1], [2·batch])
+pub(crate) fn guidance_batch(returns: &Tensor) -> (Tensor, Tensor) {
+    let b = returns.size()[0];
+    let dev = returns.device();
+    let keep = Tensor::cat(
+        &[
+            Tensor::ones([b], (Kind::Float, dev)),
+            Tensor::zeros([b], (Kind::Float, dev)),
+        ],
+        0,
+    );
+    (Tensor::cat(&[returns, returns], 0), keep)
 }

@@ -399,17 +399,13 @@ impl TemporalUnet {
         force_dropout: bool,
         train: bool,
     ) -> Tensor {
-        let b = x.size()[0];
-        let keep = match returns {
-            Some(_) if force_dropout => Tensor::zeros([b], (Kind::Float, x.device())),
-            Some(_) if train && self.cfg.condition_dropout > 0.0 => {
-                Tensor::rand([b], (Kind::Float, x.device()))
-                    .ge(self.cfg.condition_dropout)
-                    .to_kind(Kind::Float)
-            }
-            Some(_) => Tensor::ones([b], (Kind::Float, x.device())),
-            None => Tensor::zeros([b], (Kind::Float, x.device())),
-        };
+        let keep = crate::denoiser::return_mask(
+            x,
+            returns.is_some(),
+            force_dropout,
+            train,
+            self.cfg.condition_dropout,
+        );
         self.forward_masked(x, t, returns, &keep)
     }
 
@@ -453,16 +449,7 @@ impl TemporalUnet {
     /// unconditional second, see [`crate::diffusion::Guidance`]) and runs the U-Net once on it.
     /// x: [2·batch, horizon, obs], t: [2·batch] int64 -> [2·batch, horizon, obs]
     pub fn guided_eps<'a>(&'a self, returns: &Tensor) -> impl Fn(&Tensor, &Tensor) -> Tensor + 'a {
-        let b = returns.size()[0];
-        let returns2 = Tensor::cat(&[returns, returns], 0);
-        let dev = returns.device();
-        let keep = Tensor::cat(
-            &[
-                Tensor::ones([b], (Kind::Float, dev)),
-                Tensor::zeros([b], (Kind::Float, dev)),
-            ],
-            0,
-        );
+        let (returns2, keep) = crate::denoiser::guidance_batch(returns);
         move |x: &Tensor, t: &Tensor| self.forward_masked(x, t, Some(&returns2), &keep)
     }
 
