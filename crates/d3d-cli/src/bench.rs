@@ -588,6 +588,20 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
             p.inverse(&pair)?;
             Ok(())
         })?;
+        // 10 episodes' decisions in one batch against one after another
+        let (hint10, hist10) = (vec![hint[0].clone(); 10], vec![hist[0].clone(); 10]);
+        let batched = time_ms(args.iters, || {
+            p.plan_warm(&hist10, &hint10)?;
+            p.inverse(&pairs10)?;
+            Ok(())
+        })?;
+        let sequential = time_ms(args.iters, || {
+            for _ in 0..10 {
+                p.plan_warm(&hist, &hint)?;
+                p.inverse(&pair)?;
+            }
+            Ok(())
+        })?;
         configs.insert(
             name,
             serde_json::json!({
@@ -596,6 +610,8 @@ fn d3d_bench(args: &D3dBenchArgs) -> Result<()> {
                 "plan_length": len,
                 "train_step_ms": train_ms,
                 "decision_ms": decision_ms,
+                "batched10_decision_ms": batched,
+                "sequential10_decision_ms": sequential,
             }),
         );
     }
