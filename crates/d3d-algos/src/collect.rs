@@ -56,6 +56,11 @@ pub trait CollectProgress {
     fn part(&mut self, _what: &str) {}
     /// `n` more transitions are kept.
     fn transitions(&mut self, _n: usize) {}
+    /// Checked at every batched step: `Some(why)` stops the collection with an error (an
+    /// interrupt the front end saw).
+    fn stop(&mut self) -> Option<String> {
+        None
+    }
 }
 
 /// No progress display.
@@ -242,6 +247,9 @@ fn collect_one(
     let mut eps: Vec<Episode> = (0..n_envs).map(|_| Episode::default()).collect();
     let mut out = Episode::default();
     while out.len() < args.transitions {
+        if let Some(why) = progress.stop() {
+            return Err(AlgoError::input(why));
+        }
         let mut means: Vec<Vec<f64>> = Vec::new();
         let mut actions: Vec<Vec<f32>> = match policy {
             Policy::Actor(p) => p.act_batch(&obs)?,

@@ -387,6 +387,11 @@ pub trait EvalProgress {
     fn setting(&mut self, _what: &str) {}
     /// `n` more env steps ran.
     fn steps(&mut self, _n: usize) {}
+    /// Checked after every batched step: `Some(why)` stops the evaluation with an error (an
+    /// interrupt the front end saw, e.g. Ctrl-C in Python).
+    fn stop(&mut self) -> Option<String> {
+        None
+    }
 }
 
 /// No progress display.
@@ -452,7 +457,11 @@ pub fn evaluate(
             for chunk in seeds.chunks(MAX_BATCH) {
                 let mut envs = env.make(model, spec.seed, chunk.len())?;
                 episodes.extend(run_episodes(&mut envs, &mut *a, chunk, |running| {
-                    progress.steps(running)
+                    progress.steps(running);
+                    match progress.stop() {
+                        Some(why) => Err(EnvError::Invalid(why)),
+                        None => Ok(()),
+                    }
                 })?);
             }
             results.push(SettingResult::new(&env.spec.id, rate, est, episodes));

@@ -95,12 +95,12 @@ pub struct EpisodeResult {
 
 /// Runs one episode in every env of `envs` (env i with seed `seeds[i]`) until each terminates
 /// or truncates. `on_step` is called after every batched step with the number of envs still
-/// running (for progress bars).
+/// running (for progress bars); an error from it stops the run (an interrupt) and is returned.
 pub fn run_episodes<E: Env>(
     envs: &mut [FrameDrop<E>],
     agent: &mut dyn Agent,
     seeds: &[u64],
-    mut on_step: impl FnMut(usize),
+    mut on_step: impl FnMut(usize) -> Result<(), EnvError>,
 ) -> Result<Vec<EpisodeResult>, EnvError> {
     if envs.len() != seeds.len() {
         return Err(EnvError::Dimension {
@@ -175,7 +175,7 @@ pub fn run_episodes<E: Env>(
                 });
             }
         }
-        on_step(active.iter().filter(|a| **a).count());
+        on_step(active.iter().filter(|a| **a).count())?;
     }
     results
         .into_iter()
@@ -517,7 +517,7 @@ mod substitution_tests {
         };
         let mut envs = vec![FrameDrop::new(env, cfg).expect("valid")];
         let mut agent = HoldLast::new(RandomAgent::new(&spec));
-        let res = run_episodes(&mut envs, &mut agent, &[0], |_| {}).expect("run");
+        let res = run_episodes(&mut envs, &mut agent, &[0], |_| Ok(())).expect("run");
         // decisions after steps 2, 3 and 5 hold obs 1, 1 and 4: errors 1, 2, 1
         let mae = res[0].substitution_mae.expect("substituted");
         assert!((mae - 4.0 / 3.0).abs() < 1e-12, "{mae}");

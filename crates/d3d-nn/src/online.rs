@@ -145,7 +145,7 @@ pub fn evaluate<E: Env>(td3: &Td3, envs: Vec<E>) -> Result<SettingResult, TrainE
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| TrainError::Env(EnvError::Invalid(e.to_string())))?;
     let seeds = eval_seeds(wrapped.len());
-    let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| {})?;
+    let res = run_episodes(&mut wrapped, &mut Greedy(td3), &seeds, |_| Ok(()))?;
     Ok(SettingResult::new(
         &id,
         0.0,

@@ -382,18 +382,57 @@ impl EvalAgent for PyPolicyEval {
     }
 }
 
-/// An indicatif bar over env steps (hidden where stderr is not a terminal).
-struct Bar(Option<indicatif::ProgressBar>);
+/// Lets a registry agent's evaluation cross `py.detach`, which asks for `Send` only so that no
+/// Python object is touched without the GIL.
+struct NoPython<T>(T);
+
+// SAFETY: only a registry agent (Rust networks, no Python object) and the evaluation's spec
+// and progress are wrapped, and `detach` runs the closure on the calling thread; the progress
+// takes the GIL itself (`Python::attach`) for its signal check. The Python callable's agent is
+// never wrapped.
+unsafe impl<T> Send for NoPython<T> {}
+
+impl<T> NoPython<T> {
+    fn into_inner(self) -> T {
+        self.0
+    }
+}
+
+/// An indicatif bar over env steps (hidden where stderr is not a terminal), and Python's
+/// signals checked at every step, so Ctrl-C stops a long evaluation (its KeyboardInterrupt is
+/// kept and raised once the evaluator returns).
+struct Bar {
+    bar: Option<indicatif::ProgressBar>,
+    interrupt: Option<PyErr>,
+}
 
 impl EvalProgress for Bar {
     fn setting(&mut self, what: &str) {
-        if let Some(b) = &self.0 {
+        if let Some(b) = &self.bar {
             b.set_message(what.to_string());
         }
     }
     fn steps(&mut self, n: usize) {
-        if let Some(b) = &self.0 {
+        if let Some(b) = &self.bar {
             b.inc(n as u64);
+        }
+    }
+    fn stop(&mut self) -> Option<String> {
+        let e = Python::attach(|py| py.check_signals()).err()?;
+        self.interrupt = Some(e);
+        Some("interrupted".into())
+    }
+}
+
+impl Bar {
+    /// The evaluator's result, or the interrupt that stopped it.
+    fn finish<T>(self, result: d3d_algos::Result<T>) -> PyResult<T> {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+        match (self.interrupt, result) {
+            (Some(e), _) => Err(e),
+            (None, r) => r.map_err(value_error),
         }
     }
 }
@@ -450,7 +489,8 @@ pub fn evaluate(
         dataset: dataset.clone(),
     };
     let bar = |spec: &EvalSpec, a: &LoadedAgent| {
-        Bar(progress.then(|| {
+        Bar {
+        bar: progress.then(|| {
             let b = indicatif::ProgressBar::new(spec.max_steps(a) as u64);
             if let Ok(style) = indicatif::ProgressStyle::with_template(
                 "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
@@ -458,7 +498,9 @@ pub fn evaluate(
                 b.set_style(style.progress_chars("=> "));
             }
             b
-        }))
+        }),
+        interrupt: None,
+    }
     };
     let report = if let Ok(mut a) = agent.cast::<Agent>().map(|a| a.borrow_mut()) {
         let a = &mut *a;
@@ -470,10 +512,12 @@ pub fn evaluate(
         };
         let spec = spec(binding);
         let mut bar = bar(&spec, &a.loaded);
-        let report = d3d_algos::evaluate(&mut a.loaded, &spec, &mut bar);
-        if let Some(b) = bar.0 {
-            b.finish_and_clear();
-        }
+        // a registry agent runs with the GIL released, so Python threads go on meanwhile
+        let job = NoPython((&mut a.loaded, &spec, &mut bar));
+        let report = py.detach(move || {
+            let (loaded, spec, bar) = job.into_inner();
+            d3d_algos::evaluate(loaded, spec, bar)
+        });
         // the agent's own setting again, its episodes to be started anew
         a.loaded
             .agent
@@ -481,7 +525,7 @@ pub fn evaluate(
             .map_err(value_error)?;
         a.n = 0;
         a.pending = None;
-        report.map_err(value_error)?
+        bar.finish(report)?
     } else if agent.is_callable() {
         let id = env.ok_or_else(|| value_error("env: a callable policy needs env"))?;
         let (obs_dim, act_dim) = d3d_mujoco::dims(id, &Default::default())
@@ -519,19 +563,15 @@ pub fn evaluate(
         let spec = spec(binding);
         let mut bar = bar(&spec, &loaded);
         let report = d3d_algos::evaluate(&mut loaded, &spec, &mut bar);
-        if let Some(b) = bar.0 {
-            b.finish_and_clear();
-        }
         if let Some(e) = error.borrow_mut().take() {
             return Err(e);
         }
-        report.map_err(value_error)?
+        bar.finish(report)?
     } else {
         return Err(pyo3::exceptions::PyTypeError::new_err(
             "agent: expected a d3d.Agent or a callable (observations, dropped) -> actions",
         ));
     };
-    let _ = py;
     if let Some(path) = &json {
         report
             .write(path)

@@ -71,24 +71,34 @@ pub fn load_dataset<'py>(
     Ok((out, format))
 }
 
-/// A bar over the transitions kept (hidden where stderr is not a terminal).
-struct Bar(Option<indicatif::ProgressBar>);
+/// A bar over the transitions kept (hidden where stderr is not a terminal), and Python's
+/// signals checked at every step, so Ctrl-C stops a long collection (nothing is written).
+struct Bar {
+    bar: Option<indicatif::ProgressBar>,
+    interrupt: Option<PyErr>,
+}
 
 impl CollectProgress for Bar {
     fn part(&mut self, what: &str) {
-        if let Some(b) = &self.0 {
+        if let Some(b) = &self.bar {
             b.set_message(what.to_string());
         }
     }
     fn transitions(&mut self, n: usize) {
-        if let Some(b) = &self.0 {
+        if let Some(b) = &self.bar {
             b.inc(n as u64);
         }
+    }
+    fn stop(&mut self) -> Option<String> {
+        let e = Python::attach(|py| py.check_signals()).err()?;
+        self.interrupt = Some(e);
+        Some("interrupted".into())
     }
 }
 
 /// `d3d collect`: rolls `policy` (or each part of `mix`) out for `transitions` and writes the
-/// dataset to `out` (atomically); returns its statistics. The GIL is released meanwhile.
+/// dataset to `out` (atomically); returns its statistics. The GIL is released meanwhile;
+/// `threads` sets libtorch's threads (the envs step on rayon's pool: `RAYON_NUM_THREADS`).
 #[pyfunction]
 #[pyo3(signature = (env, out, policy="expert", mix=None, transitions=1_000_000, seed=0, noise=0.0, envs=16, use_contact_forces=None, threads=None, progress=true))]
 #[allow(clippy::too_many_arguments)]
@@ -124,10 +134,6 @@ pub fn collect<'py>(
     if let Some(t) = threads {
         d3d_nn::set_threads(t).map_err(|e| value_error(format!("threads: {e}")))?;
     }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.unwrap_or_else(d3d_algos::runtime::cores))
-        .build()
-        .map_err(|e| value_error(format!("threads: {e}")))?;
     let bar = progress.then(|| {
         let b = indicatif::ProgressBar::new((spec.parts.len() * transitions) as u64);
         if let Ok(style) = indicatif::ProgressStyle::with_template(
@@ -137,14 +143,22 @@ pub fn collect<'py>(
         }
         b
     });
-    let ds = py.detach(|| {
-        let mut bar = Bar(bar);
-        let ds = pool.install(|| d3d_algos::collect::collect(&spec, &mut bar));
-        if let Some(b) = bar.0 {
+    let (ds, interrupt) = py.detach(|| {
+        let mut bar = Bar {
+            bar,
+            interrupt: None,
+        };
+        // on this thread (the envs step on rayon's global pool), so that the signal check
+        // runs on Python's main thread
+        let ds = d3d_algos::collect::collect(&spec, &mut bar);
+        if let Some(b) = bar.bar {
             b.finish_and_clear();
         }
-        ds
+        (ds, bar.interrupt)
     });
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
     let ds = ds.map_err(value_error)?;
     py.detach(|| d3d_data::write_d4rl(&out, &ds))
         .map_err(data_error)?;

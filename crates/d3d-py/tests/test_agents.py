@@ -6,9 +6,11 @@ imported first; errors are Python exceptions."""
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -214,3 +216,48 @@ def test_errors_are_python_exceptions_with_one_line(runs, tmp_path):
     agent.act(np.zeros((2, 11)), rewards=np.zeros(2))
     with pytest.raises(ValueError, match="rewards: DT conditions on the return to go"):
         agent.act(np.zeros((2, 11)))
+
+
+@pytest.mark.parametrize("call", [
+    'd3d.evaluate(d3d.load_agent("expert", env="Hopper-v4"), episodes=500, progress=False)',
+    'd3d.collect("Hopper-v4", out, transitions=5_000_000, envs=4, progress=False)',
+])
+def test_ctrl_c_stops_a_long_call_and_python_threads_run_meanwhile(tmp_path, call):
+    """SIGINT two seconds into the call: it raises KeyboardInterrupt at once (collect writes
+    nothing) instead of running to its end; a Python thread kept running meanwhile (the GIL is
+    released)."""
+    out = tmp_path / "never.hdf5"
+    code = textwrap.dedent(f"""
+        import threading, time
+        import d3d
+        out = {str(out)!r}
+        ticks = [0]
+        def tick():
+            while True:
+                ticks[0] += 1
+                time.sleep(0.01)
+        threading.Thread(target=tick, daemon=True).start()
+        print("ready", flush=True)
+        t0 = time.time()
+        try:
+            {call}
+            print("finished")
+        except KeyboardInterrupt:
+            print("interrupted", round(time.time() - t0, 1), ticks[0], flush=True)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    try:
+        stdout, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the call did not stop within 30 s of SIGINT")
+    assert proc.returncode == 0, stderr
+    word, seconds, ticks = stdout.split()
+    assert word == "interrupted", stdout
+    assert float(seconds) < 10.0, stdout
+    assert int(ticks) > 20, f"the ticking thread stalled: {stdout}"
+    assert not out.exists()

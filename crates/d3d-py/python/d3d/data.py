@@ -48,8 +48,9 @@ def collect(
     several whose datasets are concatenated (``["medium", "expert"]`` makes medium-expert; a
     part ``"dataset:PATH"`` repeats an existing dataset's transitions), each contributing
     ``transitions``. ``noise``: Gaussian action noise σ as a fraction of the action half-range.
-    ``envs`` are stepped together on ``threads`` threads (default every core; the arrays do not
-    depend on either). The file is written atomically; the statistics are returned. The arrays
+    ``envs`` are stepped together on every core (``RAYON_NUM_THREADS`` limits them); ``threads``
+    sets libtorch's threads for the policy (the arrays depend on neither). Ctrl-C stops it and
+    writes nothing. The file is written atomically; the statistics are returned. The arrays
     equal the CLI's for the same arguments when ``MKL_CBWR=COMPATIBLE`` is set (see
     :func:`d3d.evaluate`).
     """
