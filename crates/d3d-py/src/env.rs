@@ -67,8 +67,8 @@ fn make_task(
     .map_err(|e| value_error(format!("drop_rate: {e}")))
 }
 
-fn stats_dict<'py>(py: Python<'py>, s: &DropStats, d: &Bound<'py, PyDict>) -> PyResult<()> {
-    let _ = py;
+/// The episode's drop bookkeeping into a step's `info`.
+fn stats_dict(s: &DropStats, d: &Bound<'_, PyDict>) -> PyResult<()> {
     d.set_item("true_return", s.true_return)?;
     d.set_item("delivered_return", s.delivered_return)?;
     d.set_item("pending_reward", s.pending_reward)?;
@@ -79,7 +79,8 @@ fn stats_dict<'py>(py: Python<'py>, s: &DropStats, d: &Bound<'py, PyDict>) -> Py
     Ok(())
 }
 
-fn spec_getters(spec: &EnvSpec) -> (Vec<f32>, Vec<f32>) {
+/// The task's action bounds (low, high).
+fn action_bounds(spec: &EnvSpec) -> (Vec<f32>, Vec<f32>) {
     (spec.action_low.clone(), spec.action_high.clone())
 }
 
@@ -135,10 +136,10 @@ impl Env {
     }
     #[getter]
     fn action_bounds(&self) -> (Vec<f32>, Vec<f32>) {
-        spec_getters(&self.spec)
+        action_bounds(&self.spec)
     }
-    /// The drop model as a dict (`model`: bernoulli / gilbert-elliott / mask, and its
-    /// parameters) and the drop seed.
+    /// The drop model (`model`: bernoulli / gilbert-elliott / mask, and its parameters) and the
+    /// drop seed, as JSON text.
     #[getter]
     fn drop_config(&self) -> PyResult<String> {
         serde_json::to_string(self.task().config()).map_err(value_error)
@@ -182,7 +183,7 @@ impl Env {
         if let Some(s) = st.success {
             info.set_item("success", s)?;
         }
-        stats_dict(py, task.stats(), &info)?;
+        stats_dict(task.stats(), &info)?;
         let obs = st.obs.unwrap_or_else(|| vec![0.0; self.spec.obs_dim]);
         Ok((
             PyArray1::from_vec(py, obs),
@@ -334,7 +335,7 @@ impl VecEnv {
     }
     #[getter]
     fn action_bounds(&self) -> (Vec<f32>, Vec<f32>) {
-        spec_getters(&self.spec)
+        action_bounds(&self.spec)
     }
 
     /// Resets every env, env i with `seeds[i]` (None: its streams continue); returns the
