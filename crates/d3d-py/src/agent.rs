@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::rc::Rc;
 
-use d3d_algos::evaluate::{EnvRule, EvalProgress, EvalSpec, LoadOptions, LoadedAgent};
+use d3d_algos::evaluate::{EnvRule, EvalSpec, LoadOptions, LoadedAgent};
 use d3d_algos::policies::{resolve_policy, PolicyChoice};
 use d3d_algos::{EnvBinding, EvalAgent};
 use d3d_core::{Agent as CoreAgent, DropModel, EnvError, Estimation};
@@ -17,6 +17,7 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
+use crate::progress::Bar;
 use crate::{check_exists, value_error};
 
 fn parse_estimation(s: &str) -> PyResult<Estimation> {
@@ -398,45 +399,6 @@ impl<T> NoPython<T> {
     }
 }
 
-/// An indicatif bar over env steps (hidden where stderr is not a terminal), and Python's
-/// signals checked at every step, so Ctrl-C stops a long evaluation (its KeyboardInterrupt is
-/// kept and raised once the evaluator returns).
-struct Bar {
-    bar: Option<indicatif::ProgressBar>,
-    interrupt: Option<PyErr>,
-}
-
-impl EvalProgress for Bar {
-    fn setting(&mut self, what: &str) {
-        if let Some(b) = &self.bar {
-            b.set_message(what.to_string());
-        }
-    }
-    fn steps(&mut self, n: usize) {
-        if let Some(b) = &self.bar {
-            b.inc(n as u64);
-        }
-    }
-    fn stop(&mut self) -> Option<String> {
-        let e = Python::attach(|py| py.check_signals()).err()?;
-        self.interrupt = Some(e);
-        Some("interrupted".into())
-    }
-}
-
-impl Bar {
-    /// The evaluator's result, or the interrupt that stopped it.
-    fn finish<T>(self, result: d3d_algos::Result<T>) -> PyResult<T> {
-        if let Some(b) = &self.bar {
-            b.finish_and_clear();
-        }
-        match (self.interrupt, result) {
-            (Some(e), _) => Err(e),
-            (None, r) => r.map_err(value_error),
-        }
-    }
-}
-
 /// Evaluates `agent` (an [`Agent`] or a callable) under frame drops exactly as `d3d eval`
 /// does and returns its report as JSON text (written to `json` too, atomically, if given).
 #[pyfunction]
@@ -488,20 +450,7 @@ pub fn evaluate(
         label: label.clone(),
         dataset: dataset.clone(),
     };
-    let bar = |spec: &EvalSpec, a: &LoadedAgent| {
-        Bar {
-        bar: progress.then(|| {
-            let b = indicatif::ProgressBar::new(spec.max_steps(a) as u64);
-            if let Ok(style) = indicatif::ProgressStyle::with_template(
-                "{spinner} {msg} [{bar:30}] {human_pos}/{human_len} env steps, {per_sec}, ETA {eta}",
-            ) {
-                b.set_style(style.progress_chars("=> "));
-            }
-            b
-        }),
-        interrupt: None,
-    }
-    };
+    let bar = |spec: &EvalSpec, a: &LoadedAgent| Bar::new(progress, spec.max_steps(a), "env steps");
     let report = if let Ok(mut a) = agent.cast::<Agent>().map(|a| a.borrow_mut()) {
         let a = &mut *a;
         let binding = match env {
@@ -525,7 +474,7 @@ pub fn evaluate(
             .map_err(value_error)?;
         a.n = 0;
         a.pending = None;
-        bar.finish(report)?
+        bar.finish(report, value_error)?
     } else if agent.is_callable() {
         let id = env.ok_or_else(|| value_error("env: a callable policy needs env"))?;
         let (obs_dim, act_dim) = d3d_mujoco::dims(id, &Default::default())
@@ -566,7 +515,7 @@ pub fn evaluate(
         if let Some(e) = error.borrow_mut().take() {
             return Err(e);
         }
-        bar.finish(report)?
+        bar.finish(report, value_error)?
     } else {
         return Err(pyo3::exceptions::PyTypeError::new_err(
             "agent: expected a d3d.Agent or a callable (observations, dropped) -> actions",

@@ -5,12 +5,13 @@
 
 use std::path::PathBuf;
 
-use d3d_algos::collect::{CollectProgress, CollectSpec};
+use d3d_algos::collect::CollectSpec;
 use d3d_core::{Array, ArrayData, MetaValue};
 use numpy::{PyArray1, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use crate::progress::Bar;
 use crate::{data_error, value_error};
 
 fn rows<'py, T: numpy::Element>(
@@ -71,31 +72,6 @@ pub fn load_dataset<'py>(
     Ok((out, format))
 }
 
-/// A bar over the transitions kept (hidden where stderr is not a terminal), and Python's
-/// signals checked at every step, so Ctrl-C stops a long collection (nothing is written).
-struct Bar {
-    bar: Option<indicatif::ProgressBar>,
-    interrupt: Option<PyErr>,
-}
-
-impl CollectProgress for Bar {
-    fn part(&mut self, what: &str) {
-        if let Some(b) = &self.bar {
-            b.set_message(what.to_string());
-        }
-    }
-    fn transitions(&mut self, n: usize) {
-        if let Some(b) = &self.bar {
-            b.inc(n as u64);
-        }
-    }
-    fn stop(&mut self) -> Option<String> {
-        let e = Python::attach(|py| py.check_signals()).err()?;
-        self.interrupt = Some(e);
-        Some("interrupted".into())
-    }
-}
-
 /// `d3d collect`: rolls `policy` (or each part of `mix`) out for `transitions` and writes the
 /// dataset to `out` (atomically); returns its statistics. The GIL is released meanwhile;
 /// `threads` sets libtorch's threads (the envs step on rayon's pool: `RAYON_NUM_THREADS`).
@@ -134,32 +110,15 @@ pub fn collect<'py>(
     if let Some(t) = threads {
         d3d_nn::set_threads(t).map_err(|e| value_error(format!("threads: {e}")))?;
     }
-    let bar = progress.then(|| {
-        let b = indicatif::ProgressBar::new((spec.parts.len() * transitions) as u64);
-        if let Ok(style) = indicatif::ProgressStyle::with_template(
-            "{spinner} collect {msg} [{bar:30}] {human_pos}/{human_len} transitions, {per_sec}, ETA {eta}",
-        ) {
-            b.set_style(style.progress_chars("=> "));
-        }
-        b
-    });
-    let (ds, interrupt) = py.detach(|| {
-        let mut bar = Bar {
-            bar,
-            interrupt: None,
-        };
+    let total = spec.parts.len() * transitions;
+    let (ds, bar) = py.detach(|| {
+        let mut bar = Bar::new(progress, total, "transitions");
         // on this thread (the envs step on rayon's global pool), so that the signal check
         // runs on Python's main thread
         let ds = d3d_algos::collect::collect(&spec, &mut bar);
-        if let Some(b) = bar.bar {
-            b.finish_and_clear();
-        }
-        (ds, bar.interrupt)
+        (ds, bar)
     });
-    if let Some(e) = interrupt {
-        return Err(e);
-    }
-    let ds = ds.map_err(value_error)?;
+    let ds = bar.finish(ds, value_error)?;
     py.detach(|| d3d_data::write_d4rl(&out, &ds))
         .map_err(data_error)?;
     let s = ds.stats();

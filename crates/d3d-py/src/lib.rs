@@ -13,6 +13,7 @@ use pyo3::prelude::*;
 mod agent;
 mod data;
 mod env;
+mod progress;
 
 /// A bad argument or file, as the CLI words it: one line, raised as `ValueError`.
 pub(crate) fn value_error(e: impl std::fmt::Display) -> PyErr {

@@ -1,0 +1,91 @@
+//! One progress display for the long calls (`evaluate`, `collect`): an indicatif bar (hidden
+//! where stderr is not a terminal, or when the caller asks for none), and Python's signals
+//! checked at every step, so Ctrl-C stops the call; the KeyboardInterrupt is kept and raised
+//! once the library returns.
+
+use d3d_algos::collect::CollectProgress;
+use d3d_algos::EvalProgress;
+use pyo3::prelude::*;
+
+pub(crate) struct Bar {
+    bar: Option<indicatif::ProgressBar>,
+    interrupt: Option<PyErr>,
+}
+
+impl Bar {
+    /// A bar over `total` units named by `unit` (`env steps`, `transitions`); none unless
+    /// `show`.
+    pub(crate) fn new(show: bool, total: usize, unit: &str) -> Self {
+        let bar = show.then(|| {
+            let b = indicatif::ProgressBar::new(total as u64);
+            let template = format!(
+                "{{spinner}} {{msg}} [{{bar:30}}] {{human_pos}}/{{human_len}} {unit}, {{per_sec}}, ETA {{eta}}"
+            );
+            if let Ok(style) = indicatif::ProgressStyle::with_template(&template) {
+                b.set_style(style.progress_chars("=> "));
+            }
+            b
+        });
+        Self {
+            bar,
+            interrupt: None,
+        }
+    }
+
+    fn message(&self, what: &str) {
+        if let Some(b) = &self.bar {
+            b.set_message(what.to_string());
+        }
+    }
+
+    fn inc(&self, n: usize) {
+        if let Some(b) = &self.bar {
+            b.inc(n as u64);
+        }
+    }
+
+    fn check(&mut self) -> Option<String> {
+        let e = Python::attach(|py| py.check_signals()).err()?;
+        self.interrupt = Some(e);
+        Some("interrupted".into())
+    }
+
+    /// The library's result, or the interrupt that stopped it; `error` maps its error.
+    pub(crate) fn finish<T, E>(
+        self,
+        result: Result<T, E>,
+        error: impl Fn(E) -> PyErr,
+    ) -> PyResult<T> {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+        match (self.interrupt, result) {
+            (Some(e), _) => Err(e),
+            (None, r) => r.map_err(error),
+        }
+    }
+}
+
+impl EvalProgress for Bar {
+    fn setting(&mut self, what: &str) {
+        self.message(what);
+    }
+    fn steps(&mut self, n: usize) {
+        self.inc(n);
+    }
+    fn stop(&mut self) -> Option<String> {
+        self.check()
+    }
+}
+
+impl CollectProgress for Bar {
+    fn part(&mut self, what: &str) {
+        self.message(&format!("collect {what}"));
+    }
+    fn transitions(&mut self, n: usize) {
+        self.inc(n);
+    }
+    fn stop(&mut self) -> Option<String> {
+        self.check()
+    }
+}
