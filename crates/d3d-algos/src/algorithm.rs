@@ -33,17 +33,22 @@ pub enum Algo {
     /// TD3 (Fujimoto et al. 2018), trained online (`d3d train-online td3`); its policy files
     /// are the frozen baseline and the data collector.
     Td3,
+    /// RLRD (Bouteiller et al. 2021): DC/AC trained online on the delay-augmented state
+    /// (`d3d train-online rlrd`), under the drop rate it is evaluated at (the paper's
+    /// protocol).
+    Rlrd,
 }
 
 impl Algo {
     /// Every algorithm, in the order tables list them.
-    pub const ALL: [Algo; 6] = [
+    pub const ALL: [Algo; 7] = [
         Algo::D3d,
         Algo::Dt,
         Algo::Defog,
         Algo::Cql,
         Algo::Bc,
         Algo::Td3,
+        Algo::Rlrd,
     ];
 }
 

@@ -25,6 +25,7 @@ impl Algo {
             Algo::Bc => &algos::bc::BC,
             Algo::Cql => &algos::cql::CQL,
             Algo::Td3 => &algos::td3::TD3,
+            Algo::Rlrd => &algos::rlrd::RLRD,
         }
     }
 
@@ -292,6 +293,7 @@ mod tests {
         let cases = [
             ("algo = \"defog\"\ncontext = 20\n", Algo::Defog),
             ("algo = \"td3\"\n", Algo::Td3),
+            ("algo = \"rlrd\"\n", Algo::Rlrd),
             (
                 "env = \"Hopper-v4\"\nhorizon = 32\ndiffusion_steps = 100\n",
                 Algo::D3d,

@@ -87,6 +87,9 @@ fn committed_configs_read_strictly() {
                     Algo::Cql => d3d_nn::cql::read_config(&d)
                         .map(drop)
                         .map_err(|e| e.to_string()),
+                    Algo::Rlrd => d3d_nn::rlrd::read_config(&d)
+                        .map(drop)
+                        .map_err(|e| e.to_string()),
                     Algo::Td3 => {
                         let text = std::fs::read_to_string(d.join("config.toml")).expect("read");
                         d3d_nn::run::parse_config::<d3d_nn::online::OnlineConfig>(&text).map(drop)

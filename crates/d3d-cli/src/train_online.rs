@@ -1,7 +1,8 @@
-//! `d3d train-online td3`: TD3 trained online on a MuJoCo task (d3d-nn `online`), with a
-//! progress bar, `metrics.jsonl`, periodic evaluation, policy checkpoints at fixed intervals
-//! (each with its evaluated return, `checkpoints.jsonl`) and `--resume` after a kill;
-//! `--save-replay` writes every transition the run collected as a D4RL dataset.
+//! `d3d train-online td3` and `d3d train-online rlrd`: TD3 (d3d-nn `online`) and RLRD's DC/AC
+//! (d3d-nn `rlrd`) trained online on a MuJoCo task, with a progress bar, `metrics.jsonl`,
+//! periodic evaluation, policy checkpoints at fixed intervals (each with its evaluated return,
+//! `checkpoints.jsonl`) and `--resume` after a kill; TD3's `--save-replay` writes every
+//! transition the run collected as a D4RL dataset.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,6 +19,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub enum TrainOnlineCommand {
     /// TD3 (Fujimoto et al. 2018) with the reference code's defaults.
     Td3(Td3Args),
+    /// RLRD (Bouteiller et al. 2021): DC/AC on the delay-augmented state, trained under frame
+    /// drops (the D3D paper's protocol) or the reference's random delays.
+    Rlrd(RlrdArgs),
 }
 
 #[derive(Args)]
@@ -67,6 +71,7 @@ pub struct Td3Args {
 pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {
     match cmd {
         TrainOnlineCommand::Td3(a) => td3(a),
+        TrainOnlineCommand::Rlrd(a) => rlrd(a),
     }
 }
 
@@ -182,5 +187,256 @@ fn save_replay(run: &Path, file: &Path) -> Result<()> {
         s.return_std,
         file.display()
     );
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct RlrdArgs {
+    /// Gymnasium ID of the task.
+    #[arg(long)]
+    env: String,
+    /// Total environment steps (a new run: 1000000, the reference's).
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder (config.toml, metrics.jsonl, checkpoints.jsonl, policy_*.safetensors, state/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint (its own settings; --steps may raise
+    /// its length, other flags must agree with it).
+    #[arg(long)]
+    resume: bool,
+    /// Train under frame drops at this rate (the D3D paper's protocol): a dropped frame is one
+    /// step more of observation delay, capped at --max-obs-delay (7 when μ > 0), past which
+    /// the last received observation stands. 0: no drops, no delays.
+    #[arg(long)]
+    drop_rate: Option<f64>,
+    /// The reference's RandomDelayEnv instead of drops: observation delays uniform in
+    /// 0..=--max-obs-delay (7), action delays 1 + 0..=--max-act-delay (1).
+    #[arg(long, conflicts_with = "drop_rate")]
+    random_delays: bool,
+    /// The largest observation delay (the cap under drops; the top of random delays).
+    #[arg(long)]
+    max_obs_delay: Option<usize>,
+    /// The largest extra action delay (the action delay is 1 + uniform 0..=this).
+    #[arg(long)]
+    max_act_delay: Option<usize>,
+    /// DC/AC hyper-parameters as TOML: a `[rlrd]` table (hidden, lr, gamma, tau, reward_scale,
+    /// entropy_scale, loss_alpha, batch_size, start_steps, buffer_size, backup) and/or a
+    /// `[delays]` table (drop_rate, random_obs_delays, max_obs_delay, max_act_delay); flags
+    /// override it.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Environment steps before the first update (the reference's 10000).
+    #[arg(long)]
+    start_steps: Option<usize>,
+    /// The value target: `reference` (dcac.py's, one reward term past the cut) or `n-step`.
+    #[arg(long, value_enum)]
+    backup: Option<BackupArg>,
+    /// Evaluate every this many steps (deterministic policy, under the run's own drops/delays).
+    #[arg(long, default_value_t = 5_000)]
+    eval_interval: usize,
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// Save a policy and the resume state every this many steps.
+    #[arg(long, default_value_t = 50_000)]
+    checkpoint_interval: usize,
+    /// Ant: observe the contact forces (Ant-v4: 111 dims, as D4RL's ant).
+    #[arg(long)]
+    use_contact_forces: Option<bool>,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// cpu, cuda or cuda:N (auto: cuda when available).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BackupArg {
+    Reference,
+    NStep,
+}
+
+/// The `--config` file of `train-online rlrd`.
+#[derive(serde::Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct RlrdFile {
+    delays: Option<d3d_nn::rlrd::DelaySettings>,
+    rlrd: Option<d3d_nn::rlrd::RlrdConfig>,
+}
+
+/// The run's settings: a resumed run's own, else the config file's and the defaults, with
+/// the flags on top.
+fn rlrd_config(a: &RlrdArgs) -> Result<d3d_nn::rlrd::RlrdRunConfig> {
+    use d3d_nn::rlrd::{Backup, DelaySettings, RlrdRunConfig};
+    let resumed = a.resume && a.out.join("config.toml").is_file();
+    let mut cfg = if resumed {
+        d3d_nn::rlrd::read_config(&a.out).with_context(|| format!("--out {}", a.out.display()))?
+    } else {
+        let file = match &a.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| {
+                    d3d_algos::AlgoError::input(format!("--config {}: {e}", p.display()))
+                })?;
+                toml::from_str::<RlrdFile>(&text).map_err(|e| {
+                    d3d_algos::AlgoError::input(format!(
+                        "--config {}: {}",
+                        p.display(),
+                        e.message().trim()
+                    ))
+                })?
+            }
+            None => RlrdFile::default(),
+        };
+        let rate = a.drop_rate.unwrap_or(0.0);
+        let delays = file.delays.unwrap_or_else(|| {
+            if a.random_delays {
+                DelaySettings::reference_random()
+            } else {
+                DelaySettings::paper(rate)
+            }
+        });
+        RlrdRunConfig {
+            env: a.env.clone(),
+            use_contact_forces: a.use_contact_forces,
+            steps: 1_000_000,
+            seed: a.seed,
+            eval_interval: a.eval_interval,
+            eval_episodes: a.eval_episodes,
+            checkpoint_interval: a.checkpoint_interval,
+            delays,
+            rlrd: file.rlrd.unwrap_or_default(),
+        }
+    };
+    if let Some(s) = a.steps {
+        cfg.steps = s;
+    }
+    if let Some(r) = a.drop_rate {
+        if r > 0.0 && cfg.delays.drop_rate == 0.0 && a.max_obs_delay.is_none() && !resumed {
+            cfg.delays = DelaySettings::paper(r);
+        }
+        cfg.delays.drop_rate = r;
+    }
+    if a.random_delays && !cfg.delays.random_obs_delays && !resumed {
+        cfg.delays = DelaySettings::reference_random();
+    }
+    if let Some(m) = a.max_obs_delay {
+        cfg.delays.max_obs_delay = m;
+    }
+    if let Some(m) = a.max_act_delay {
+        cfg.delays.max_act_delay = m;
+    }
+    if let Some(s) = a.start_steps {
+        cfg.rlrd.start_steps = s;
+    }
+    if let Some(b) = a.backup {
+        cfg.rlrd.backup = match b {
+            BackupArg::Reference => Backup::Reference,
+            BackupArg::NStep => Backup::NStep,
+        };
+    }
+    Ok(cfg)
+}
+
+fn rlrd(a: &RlrdArgs) -> Result<()> {
+    if let Some(s) = a.steps {
+        anyhow::ensure!(s > 0, "--steps: must be at least 1");
+    }
+    let device = d3d_algos::runtime::parse_device(&a.device)?;
+    d3d_algos::registry::check_folder_algo(
+        &a.out,
+        d3d_algos::Algo::Rlrd,
+        "--out",
+        "an RLRD run (train-online rlrd)",
+    )?;
+    d3d_nn::set_threads(a.threads).context("--threads")?;
+    let cfg = rlrd_config(a)?;
+    anyhow::ensure!(
+        cfg.env == a.env,
+        "--env {}: the run in --out {} is on {}",
+        a.env,
+        a.out.display(),
+        cfg.env
+    );
+    if let Some(r) = a.drop_rate {
+        anyhow::ensure!(
+            r.is_finite() && (0.0..1.0).contains(&r),
+            "--drop-rate {r}: must be in [0, 1)"
+        );
+    }
+    for (flag, v) in [
+        ("--max-obs-delay", a.max_obs_delay),
+        ("--max-act-delay", a.max_act_delay),
+    ] {
+        if let Some(v) = v {
+            anyhow::ensure!(
+                v <= d3d_nn::rlrd::MAX_DELAY,
+                "{flag} {v}: more than d3d allows ({})",
+                d3d_nn::rlrd::MAX_DELAY
+            );
+        }
+    }
+    // what is left to check came from the config file (a new run) or the run itself
+    let source = match (&a.config, a.out.join("config.toml").is_file() && a.resume) {
+        (Some(p), false) => format!("--config {}", p.display()),
+        _ => format!("--out {}", a.out.display()),
+    };
+    cfg.validate()
+        .map_err(|e| d3d_algos::AlgoError::input(format!("{source}: {e}")))?;
+    let opts = EnvOptions {
+        use_contact_forces: cfg.use_contact_forces,
+    };
+    d3d_mujoco::make(&a.env, &opts).context("--env")?;
+    let bar = ProgressBar::new(cfg.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} RLRD {msg} [{bar:30}] {human_pos}/{human_len} steps, {per_sec}, ETA {eta}",
+        )?
+        .progress_chars("=> "),
+    );
+    let make = || d3d_mujoco::make(&a.env, &opts);
+    let env_id = a.env.clone();
+    let records = d3d_nn::rlrd::train_rlrd(&cfg, &a.out, a.resume, device, &make, &mut |p| {
+        bar.set_position(p.step as u64);
+        if p.step.is_multiple_of(1000) {
+            let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
+            bar.set_message(format!("{env_id} eval {eval}"));
+        }
+    })
+    .with_context(|| format!("--out {}", a.out.display()))?;
+    bar.finish_and_clear();
+    let d = &cfg.delays;
+    println!(
+        "{} RLRD seed {} ({}): {} checkpoints in {}",
+        a.env,
+        a.seed,
+        if d.random_obs_delays {
+            format!(
+                "random delays, observation 0-{}, action 1-{}",
+                d.max_obs_delay,
+                d.max_act_delay + 1
+            )
+        } else {
+            format!(
+                "drop rate {}, observation delay cap {}",
+                d.drop_rate, d.max_obs_delay
+            )
+        },
+        records.len(),
+        a.out.display()
+    );
+    for r in &records {
+        println!(
+            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}{}",
+            r.step,
+            r.eval_return_mean,
+            r.eval_return_ci95,
+            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}")),
+            r.eval_success_rate
+                .map_or(String::new(), |s| format!("  success {:.0}%", 100.0 * s))
+        );
+    }
     Ok(())
 }

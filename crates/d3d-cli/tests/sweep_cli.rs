@@ -636,6 +636,69 @@ fn per_rate_cells_train_on_masked_data_and_share_a_row() {
     );
 }
 
+/// `algo = "rlrd"`: a run per (task, seed, drop rate), trained online under that rate by
+/// `d3d train-online rlrd` and evaluated there, no dataset; its row is in each dataset's table.
+#[test]
+fn rlrd_cells_train_online_per_rate_and_share_a_row() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let data = dataset(dir.path());
+    let out = dir.path().join("out");
+    let text = format!(
+        "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0]\nepisodes = 2\njobs = 2\n\
+         [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
+         [[algos]]\nlabel = \"BC\"\nalgo = \"bc\"\npreset = \"tiny\"\nsteps = 30\n\
+         [[algos]]\nlabel = \"RLRD\"\nalgo = \"rlrd\"\nsteps = 300\n",
+        out = s(&out),
+        data = s(&data),
+    );
+    let file = dir.path().join("sweep.toml");
+    std::fs::write(&file, &text).expect("write");
+    let dry = ok(&d3d(&["sweep", "--config", s(&file), "--dry-run"]));
+    assert!(dry.contains("Hopper-v4/RLRD/seed0/mu0.5"), "{dry}");
+    ok(&d3d(&["sweep", "--config", s(&file)]));
+    for (name, rate) in [("mu0", 0.0), ("mu0.5", 0.5)] {
+        let cell = out.join("Hopper-v4/RLRD/seed0").join(name);
+        let r = read_json(&cell.join("results.json"));
+        assert_eq!(r["algo"], "rlrd");
+        let rates: Vec<f64> = r["results"]
+            .as_array()
+            .expect("results")
+            .iter()
+            .map(|x| x["drop_rate"].as_f64().expect("rate"))
+            .collect();
+        assert_eq!(rates, [rate], "{name} is evaluated at its rate only");
+        let config = std::fs::read_to_string(cell.join("run/config.toml")).expect("config");
+        assert!(
+            config.contains(&format!("drop_rate = {rate:?}")),
+            "{config}"
+        );
+        assert!(config.contains("steps = 300"), "{config}");
+    }
+    let report = read_json(&out.join("results.json"));
+    let row = report["tables"][0]["methods"]
+        .as_array()
+        .expect("methods")
+        .iter()
+        .find(|m| m["label"] == "RLRD")
+        .expect("an RLRD row")
+        .clone();
+    assert_eq!(row["seeds_done"], 1, "{row}");
+    assert!(
+        row["points"]
+            .as_array()
+            .expect("points")
+            .iter()
+            .all(|p| p["mean"].as_f64().is_some()),
+        "every rate has its run: {row}"
+    );
+    let bad = text.replace("steps = 300\n", "steps = 300\npreset = \"cpu\"\n");
+    std::fs::write(&file, bad).expect("write");
+    fails(
+        &d3d(&["sweep", "--config", s(&file), "--dry-run"]),
+        "key `algos[1].preset`: not for algo = \"rlrd\"",
+    );
+}
+
 /// What a Slurm array task runs, without Slurm: `--cell NAME` trains and evaluates that one
 /// cell in the foreground (then skips it), `--status` lists each cell, and `--runner slurm
 /// --dry-run` prints the job-array script of the cells left, submitting nothing.

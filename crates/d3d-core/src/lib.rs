@@ -3,11 +3,13 @@
 //! - [`env`] — the [`Env`] trait (Gymnasium semantics: `reset(seed)`, `step(action)` with
 //!   `terminated` / `truncated`) and [`VecEnv`], N envs stepped together across threads.
 //! - [`drop`] — the RDMDP frame-drop wrapper of the D3D paper, eq. (1)-(2).
+//! - [`delay`] — random delays and frame drops as RLRD sees them (its augmented state).
 //! - [`dataset`] — offline datasets in memory, D4RL layout, split into episodes.
 //! - [`scores`] — D4RL normalized scores (d4rl/infos.py reference min/max).
 //! - [`fsx`] — atomic file writes (temp file + rename).
 
 pub mod dataset;
+pub mod delay;
 pub mod drop;
 pub mod env;
 pub mod eval;

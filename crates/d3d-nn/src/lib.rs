@@ -22,6 +22,7 @@
 //! - [`run`] — the run folder of offline training (config tagged with `algo`, metrics,
 //!   resume state).
 //! - [`bc`] — behaviour cloning into a TD3-shaped actor (D4RL's Adroit `cloned` recipe).
+//! - [`rlrd`] — RLRD's DC/AC, online on the delay-augmented state, the paper's RLRD baseline.
 
 pub mod actor;
 pub mod adam;
@@ -43,6 +44,7 @@ pub mod online;
 pub mod policy;
 pub mod preset;
 pub mod replay;
+pub mod rlrd;
 pub mod run;
 pub mod td3;
 pub mod training;

@@ -56,7 +56,7 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
     let mut cells = Vec::new();
     for (ti, t) in sw.tasks.iter().enumerate() {
         for (ai, a) in sw.algos.iter().enumerate() {
-            if !a.algo.trained() {
+            if !a.algo.trained() && !a.algo.trained_online() {
                 let name = format!("{}/{}", t.env, a.label);
                 cells.push(Cell {
                     dir: sw.out.join(&name),
@@ -91,9 +91,30 @@ pub(crate) fn cells(sw: &Sweep) -> Vec<Cell> {
     }
     for &seed in &sw.seeds {
         for (ti, t) in sw.tasks.iter().enumerate() {
+            // online algos: a run per drop rate, `<env>/<label>/seed<S>/mu<rate>`
+            for (ai, a) in sw.algos.iter().enumerate() {
+                if !a.algo.trained_online() {
+                    continue;
+                }
+                for &rate in &sw.drop_rates {
+                    let name = format!("{}/{}/seed{seed}/mu{rate}", t.env, a.label);
+                    cells.push(Cell {
+                        dir: sw.out.join(&name),
+                        name,
+                        run: None,
+                        task: ti,
+                        dataset: None,
+                        algo: ai,
+                        seed: Some(seed),
+                        train_seed: Some(seed),
+                        train_drop: Some(rate),
+                    });
+                }
+            }
             for (di, d) in t.datasets.iter().enumerate() {
                 for (ai, a) in sw.algos.iter().enumerate() {
-                    if !a.trains() || a.pretrained(&t.env, &d.name, seed) {
+                    if !a.trains() || a.algo.trained_online() || a.pretrained(&t.env, &d.name, seed)
+                    {
                         continue;
                     }
                     let base = format!("{}/{}/{}/seed{seed}", t.env, d.name, a.label);
@@ -208,10 +229,12 @@ pub(crate) fn status(sw: &Sweep, cell: &Cell) -> Status {
     }
 }
 
-/// The step a resumed run continues from: `state.json`'s `step` (written at each
-/// checkpoint), else the last `step` of `metrics.jsonl`, else 0.
+/// The step a resumed run continues from: `state.json`'s (or `state/state.json`'s) `step`
+/// (written at each checkpoint), else the last `step` of `metrics.jsonl`, else 0.
 pub(crate) fn checkpoint_step(run: &Path) -> Option<usize> {
+    // offline runs keep it in the run folder, online ones (RLRD) under state/
     let from_state = std::fs::read_to_string(run.join("state.json"))
+        .or_else(|_| std::fs::read_to_string(run.join("state/state.json")))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|v| v["step"].as_u64());

@@ -70,7 +70,7 @@ pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
         }
         Algo::Bc => (BcConfig::preset(preset, env).train_steps, 0),
         Algo::Cql => (CqlConfig::preset(preset, env).train_steps, 0),
-        Algo::Td3 => (0, 0),
+        Algo::Td3 | Algo::Rlrd => (0, 0),
     });
     a.steps.unwrap_or(train) + finetune
 }

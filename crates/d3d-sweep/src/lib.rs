@@ -27,9 +27,11 @@
 //! label = "D3D"                    # required: the method's name (rows, legends, folders)
 //! algo = "d3d"                     # required: d3d | dt | defog | cql | bc (trained offline on
 //!                                  # each dataset) | td3 (a frozen online policy, evaluated only)
-//! preset = "cpu"                   # trained algos, required: paper | cpu | tiny
-//! steps = 150000                   # trained algos, optional: training steps (the preset's;
-//!                                  # DeFog: the masked phase, its fine-tuning follows)
+//!                                  # | rlrd (trained online, a run per seed and drop rate)
+//! preset = "cpu"                   # offline algos, required: paper | cpu | tiny
+//! steps = 150000                   # offline algos, optional: training steps (the preset's;
+//!                                  # DeFog: the masked phase, its fine-tuning follows); rlrd,
+//!                                  # required: environment steps of each run
 //! estimation = ["iterative", "direct"]  # d3d only, optional: how D3D fills a dropped frame
 //!                                  # (default all three: iterative, direct, hold)
 //! policy = "expert"                # td3 only, required: expert | medium (policies/ENV/) or a
@@ -70,7 +72,11 @@
 //! was not trained with (e.g. the shipped seed-0 model plus trained seeds 1 and 2). An algo
 //! with `train_drop = "per-rate"` has a cell per (seed, drop rate μ),
 //! `<out>/<env>/<dataset>/<label>/seed<S>/mu<μ>/`, whose results hold μ only; the report takes
-//! a seed's drop-rate cells together as one seed of one row.
+//! a seed's drop-rate cells together as one seed of one row. An `rlrd` algo is trained online,
+//! under each drop rate (the D3D paper's protocol for RLRD), with no dataset: a cell per
+//! (task, seed, μ), `<out>/<env>/<label>/seed<S>/mu<μ>/`, trained by `d3d train-online rlrd
+//! --drop-rate μ --steps N --seed S --out CELL/run --threads 1 [--resume]`, evaluated at μ, its
+//! row in every dataset's table of the task (like td3).
 //! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
 //! datasets and algos of the first seed before any of the second), so the tables fill in early.
 //!
@@ -606,6 +612,69 @@ mod tests {
         );
         put(1, x0);
         assert_eq!(other_config(&sw, &cells[1]), None);
+    }
+
+    /// An rlrd algo trains online: a cell per (task, seed, drop rate) with no dataset, run as
+    /// `d3d train-online rlrd --drop-rate μ`, evaluated at μ only; it needs `steps` and takes
+    /// none of the offline keys.
+    #[test]
+    fn rlrd_cells_train_online_per_drop_rate() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (data, _, _) = dataset_and_x0_walker_config(dir.path());
+        let sweep = |extra: &str| {
+            format!(
+                "out = \"o\"\ndrop_rates = [0, 0.4]\nseeds = [1]\n\
+                 [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ a = \"{d}\", b = \"{d}\" }}\n\
+                 [[algos]]\nlabel = \"RLRD\"\nalgo = \"rlrd\"\n{extra}\n",
+                d = data.display()
+            )
+        };
+        let sw =
+            parse(&write(dir.path(), &sweep("steps = 5000")), Datasets::Needed).expect("parse");
+        let cells = cells(&sw);
+        let names: Vec<&str> = cells.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["Hopper-v4/RLRD/seed1/mu0", "Hopper-v4/RLRD/seed1/mu0.4"]
+        );
+        assert!(cells.iter().all(|c| c.trains(&sw) && c.dataset.is_none()));
+        assert_eq!(cells[1].drop_rates(&sw), vec![0.4]);
+        let args: Vec<String> = train_args(&sw, &cells[1], true)
+            .into_iter()
+            .map(|a| a.to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(&args[..2], ["train-online", "rlrd"]);
+        for pair in [
+            ["--steps", "5000"],
+            ["--seed", "1"],
+            ["--drop-rate", "0.4"],
+            ["--env", "Hopper-v4"],
+        ] {
+            assert!(args.windows(2).any(|w| w == pair), "{pair:?} in {args:?}");
+        }
+        assert!(args.contains(&"--resume".to_string()));
+        let eval: Vec<String> = eval_args(&sw, &cells[1])
+            .into_iter()
+            .map(|a| a.to_string_lossy().into_owned())
+            .collect();
+        assert!(
+            eval.windows(2).any(|w| w == ["--drop-rates", "0.4"]),
+            "{eval:?}"
+        );
+        assert!(!eval.contains(&"--dataset".to_string()), "{eval:?}");
+        assert_eq!(estimate::target_steps(&sw, &cells[0]), 5000);
+        for (extra, needle) in [
+            ("", "key `algos[0].steps`: missing"),
+            (
+                "steps = 10\npreset = \"cpu\"",
+                "key `algos[0].preset`: not for algo = \"rlrd\"",
+            ),
+            ("steps = 10\npolicy = \"expert\"", "key `algos[0].policy`"),
+        ] {
+            let p = write(dir.path(), &sweep(extra));
+            let e = format!("{:#}", parse(&p, Datasets::Needed).err().expect("an error"));
+            assert!(e.contains(needle), "{needle} not in {e}");
+        }
     }
 
     /// A dataset that is not there stops a sweep that runs or lists cells, naming the key and

@@ -109,6 +109,26 @@ pub(crate) fn csv<T: Display>(xs: &[T]) -> String {
 pub(crate) fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString> {
     let a = &sw.algos[cell.algo];
     let task = &sw.tasks[cell.task];
+    if a.algo.trained_online() {
+        // RLRD: `d3d train-online rlrd` under the cell's drop rate (its delay cap the
+        // paper's, 7 when μ > 0)
+        let mut v: Vec<OsString> = vec!["train-online".into(), a.algo.tag().into()];
+        v.extend(["--env".into(), task.env.clone().into()]);
+        if let Some(s) = a.steps {
+            v.extend(["--steps".into(), s.to_string().into()]);
+        }
+        v.extend(["--seed".into(), cell.seed.unwrap_or(0).to_string().into()]);
+        v.extend([
+            "--drop-rate".into(),
+            cell.train_drop.unwrap_or(0.0).to_string().into(),
+        ]);
+        v.extend(["--out".into(), cell.run_dir().into_os_string()]);
+        v.extend(["--threads".into(), "1".into()]);
+        if resume {
+            v.push("--resume".into());
+        }
+        return v;
+    }
     let mut v: Vec<OsString> = vec!["train".into(), "--algo".into(), a.algo.tag().into()];
     v.extend(["--env".into(), task.env.clone().into()]);
     if let Some(d) = cell.dataset {

@@ -14,11 +14,17 @@ use serde::de::DeserializeOwned;
 pub(crate) trait SweepAlgo {
     /// Trained offline on a dataset (one cell per dataset and seed); td3 is evaluated only.
     fn trained(self) -> bool;
+    /// Trained online by the sweep (rlrd): a cell per task, seed and drop rate, trained
+    /// under that rate and evaluated at it, shown in every dataset's table of its task.
+    fn trained_online(self) -> bool;
 }
 
 impl SweepAlgo for Algo {
     fn trained(self) -> bool {
         self.get().offline()
+    }
+    fn trained_online(self) -> bool {
+        self == Algo::Rlrd
     }
 }
 
@@ -88,9 +94,10 @@ impl AlgoSpec {
             .map(|(_, p)| p.as_path())
     }
 
-    /// Trains cells: an offline algo with a preset (one without is only its `runs`).
+    /// Trains cells: an offline algo with a preset (one without is only its `runs`), or an
+    /// online one (rlrd).
     pub(crate) fn trains(&self) -> bool {
-        self.algo.trained() && self.preset.is_some()
+        (self.algo.trained() && self.preset.is_some()) || self.algo.trained_online()
     }
 
     /// A pretrained run stands for this (env, dataset, seed), so the seed is not trained.
@@ -480,6 +487,37 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
                 runs,
                 configs,
                 train_drop,
+            }
+        } else if algo.trained_online() {
+            let given = [
+                ("preset", preset.is_some()),
+                ("estimation", estimation.is_some()),
+                ("policy", policy.is_some()),
+                ("runs", runs.is_some()),
+                ("configs", configs.is_some()),
+            ];
+            if let Some((key, _)) = given.iter().find(|(_, has)| *has) {
+                return Err(a.error(
+                    key,
+                    "not for algo = \"rlrd\" (trained online: `steps` sets its length)",
+                ));
+            }
+            match steps {
+                None => return Err(a.error("steps", "missing (online environment steps)")),
+                Some(0) => return Err(a.error("steps", "must be at least 1")),
+                Some(_) => {}
+            }
+            AlgoSpec {
+                label,
+                algo,
+                preset: None,
+                steps,
+                estimation: vec![Estimation::Hold],
+                policy: None,
+                runs: None,
+                configs: Vec::new(),
+                // the paper's protocol: a run per drop rate, trained under it
+                train_drop: TrainDropMode::PerRate,
             }
         } else {
             let given = [

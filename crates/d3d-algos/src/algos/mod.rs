@@ -6,4 +6,5 @@ pub mod bc;
 pub mod cql;
 pub mod d3d;
 pub mod dt;
+pub mod rlrd;
 pub mod td3;

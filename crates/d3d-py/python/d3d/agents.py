@@ -31,11 +31,12 @@ def load_agent(
     """An agent to run, batched: ``agent.reset(n)``, then ``agent.act(obs, dropped, rewards)``.
 
     ``source`` is a run folder of any registered algorithm (``d3d train``: D3D, DT, DeFog, BC,
-    CQL; ``d3d train-online td3``), or as the CLI's ``--policy``: ``expert`` / ``medium`` (the
-    shipped TD3 policies of ``env``), ``dapg`` / ``dapg-sample`` (an Adroit task's DAPG expert),
-    ``random``, or a policy file. ``env`` is the task (a run's own by default). ``estimation``
-    is D3D's way of filling dropped frames (``iterative``, ``direct`` or ``hold``; every other
-    agent holds the last received observation); ``seed`` seeds its sampler. D3D also takes the
+    CQL; ``d3d train-online``: TD3, RLRD), or as the CLI's ``--policy``: ``expert`` / ``medium``
+    (the shipped TD3 policies of ``env``), ``dapg`` / ``dapg-sample`` (an Adroit task's DAPG
+    expert), ``random``, or a policy file. ``env`` is the task (a run's own by default).
+    ``estimation`` is D3D's way of filling dropped frames (``iterative``, ``direct`` or ``hold``;
+    every other agent holds the last received observation, RLRD counts a dropped frame as one
+    more step of observation delay); ``seed`` seeds its sampler. D3D also takes the
     CLI's ``target_return``, ``sampler`` (``ddim:STEPS``) and ``warm_start`` (``K0:STEPS`` or
     ``off``).
     """
