@@ -691,6 +691,33 @@ fn rlrd_cells_train_online_per_rate_and_share_a_row() {
             .all(|p| p["mean"].as_f64().is_some()),
         "every rate has its run: {row}"
     );
+    // `--cell` needs only its own cell's dataset: none for an RLRD cell
+    let out2 = dir.path().join("out2");
+    let gone = text
+        .replace(s(&out), s(&out2))
+        .replace(s(&data), s(&dir.path().join("gone.hdf5")))
+        .replace("drop_rates = [0, 0.5]", "drop_rates = [0.5]");
+    let file2 = dir.path().join("gone.toml");
+    std::fs::write(&file2, &gone).expect("write");
+    ok(&d3d(&[
+        "sweep",
+        "--config",
+        s(&file2),
+        "--cell",
+        "Hopper-v4/RLRD/seed0/mu0.5",
+    ]));
+    assert!(out2.join("Hopper-v4/RLRD/seed0/mu0.5/results.json").is_file());
+    fails(
+        &d3d(&[
+            "sweep",
+            "--config",
+            s(&file2),
+            "--cell",
+            "Hopper-v4/random/BC/seed0",
+        ]),
+        "key `tasks[0].datasets.random`",
+    );
+
     let bad = text.replace("steps = 300\n", "steps = 300\npreset = \"cpu\"\n");
     std::fs::write(&file, bad).expect("write");
     fails(

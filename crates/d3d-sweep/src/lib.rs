@@ -232,7 +232,8 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     if args.jobs == Some(0) {
         anyhow::bail!("--jobs: must be at least 1");
     }
-    let need = if args.report {
+    // `--cell` checks only its own cell's dataset (an online cell needs none)
+    let need = if args.report || args.cell.is_some() {
         Datasets::Optional
     } else {
         Datasets::Needed
@@ -298,7 +299,8 @@ pub fn run(args: &SweepOptions) -> Result<()> {
 
 /// `--cell NAME`: runs that cell (training with resume, then evaluation) as the local runner
 /// would, in the foreground, holding the cell's folder rather than the whole `out`, so the
-/// array tasks of one sweep run side by side. A done cell is skipped.
+/// array tasks of one sweep run side by side. A done cell is skipped. Only the cell's own
+/// dataset must exist (none for a td3 or rlrd cell).
 fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
     let Some(i) = cells.iter().position(|c| c.name == name) else {
         anyhow::bail!(
@@ -307,6 +309,17 @@ fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
         );
     };
     let cell = &cells[i];
+    if let Some(d) = cell.dataset {
+        let data = &sw.tasks[cell.task].datasets[d];
+        anyhow::ensure!(
+            data.path.exists(),
+            "sweep file {}: key `tasks[{}].datasets.{}`: {}: no such file",
+            sw.file,
+            cell.task,
+            data.name,
+            data.path.display()
+        );
+    }
     std::fs::create_dir_all(&cell.dir)
         .with_context(|| format!("--cell {name}: cannot create {}", cell.dir.display()))?;
     let _lock = d3d_core::fsx::DirLock::acquire(&cell.dir)
