@@ -195,7 +195,11 @@ pub struct RlrdArgs {
     /// Gymnasium ID of the task.
     #[arg(long)]
     env: String,
-    /// Total environment steps (a new run: 1000000, the reference's).
+    /// `paper` (the reference's agent, 1M steps), `cpu` (the same agent, 150k steps) or `tiny`
+    /// (a 32-wide agent, 600 steps: tests); a new run's settings start from it.
+    #[arg(long, value_enum, default_value = "paper", conflicts_with = "config")]
+    preset: d3d_nn::Preset,
+    /// Total environment steps (the preset's unless given).
     #[arg(long)]
     steps: Option<usize>,
     #[arg(long, default_value_t = 0)]
@@ -234,14 +238,16 @@ pub struct RlrdArgs {
     /// The value target: `reference` (dcac.py's, one reward term past the cut) or `n-step`.
     #[arg(long, value_enum)]
     backup: Option<BackupArg>,
-    /// Evaluate every this many steps (deterministic policy, under the run's own drops/delays).
-    #[arg(long, default_value_t = 5_000)]
-    eval_interval: usize,
-    #[arg(long, default_value_t = 10)]
-    eval_episodes: usize,
-    /// Save a policy and the resume state every this many steps.
-    #[arg(long, default_value_t = 50_000)]
-    checkpoint_interval: usize,
+    /// Evaluate every this many steps (deterministic policy, under the run's own drops or
+    /// delays; the preset's: 5000).
+    #[arg(long)]
+    eval_interval: Option<usize>,
+    /// Episodes per evaluation (the preset's: 10).
+    #[arg(long)]
+    eval_episodes: Option<usize>,
+    /// Save a policy and the resume state every this many steps (the preset's: 50000).
+    #[arg(long)]
+    checkpoint_interval: Option<usize>,
     /// Ant: observe the contact forces (Ant-v4: 111 dims, as D4RL's ant).
     #[arg(long)]
     use_contact_forces: Option<bool>,
@@ -291,31 +297,39 @@ fn rlrd_config(a: &RlrdArgs) -> Result<d3d_nn::rlrd::RlrdRunConfig> {
             None => RlrdFile::default(),
         };
         let rate = a.drop_rate.unwrap_or(0.0);
+        let base = RlrdRunConfig::preset(a.preset, &a.env, rate);
         let delays = file.delays.unwrap_or_else(|| {
             if a.random_delays {
                 DelaySettings::reference_random()
             } else {
-                DelaySettings::paper(rate)
+                base.delays.clone()
             }
         });
-        RlrdRunConfig {
-            env: a.env.clone(),
+        let mut cfg = RlrdRunConfig {
             use_contact_forces: a.use_contact_forces,
-            steps: 1_000_000,
             seed: a.seed,
-            eval_interval: a.eval_interval,
-            eval_episodes: a.eval_episodes,
-            checkpoint_interval: a.checkpoint_interval,
             delays,
-            rlrd: file.rlrd.unwrap_or_default(),
+            rlrd: file.rlrd.unwrap_or(base.rlrd.clone()),
+            ..base
+        };
+        for (field, flag) in [
+            (&mut cfg.eval_interval, a.eval_interval),
+            (&mut cfg.eval_episodes, a.eval_episodes),
+            (&mut cfg.checkpoint_interval, a.checkpoint_interval),
+        ] {
+            if let Some(v) = flag {
+                *field = v;
+            }
         }
+        cfg
     };
     if let Some(s) = a.steps {
         cfg.steps = s;
     }
     if let Some(r) = a.drop_rate {
-        if r > 0.0 && cfg.delays.drop_rate == 0.0 && a.max_obs_delay.is_none() && !resumed {
-            cfg.delays = DelaySettings::paper(r);
+        // drops without a delay cap given: the paper's cap
+        if r > 0.0 && cfg.delays.max_obs_delay == 0 && a.max_obs_delay.is_none() && !resumed {
+            cfg.delays.max_obs_delay = DelaySettings::paper(r).max_obs_delay;
         }
         cfg.delays.drop_rate = r;
     }

@@ -170,4 +170,42 @@ fn bad_settings_are_one_line() {
         "far.toml: delays.max_act_delay = 100",
     );
     assert!(!run.join("config.toml").exists());
+    let with_preset = [&base[..], &["--preset", "tiny", "--config", s(&typo)]].concat();
+    fails(
+        &d3d(&[&with_preset[..], &["--out", s(&run)]].concat()),
+        "--config",
+    );
+}
+
+#[test]
+fn presets_set_a_new_run_and_flags_override_them() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let run = dir.path().join("run");
+    ok(&d3d(&[
+        "train-online",
+        "rlrd",
+        "--env",
+        "Hopper-v4",
+        "--preset",
+        "tiny",
+        "--drop-rate",
+        "0.3",
+        "--eval-episodes",
+        "1",
+        "--out",
+        s(&run),
+    ]));
+    let config = std::fs::read_to_string(run.join("config.toml")).expect("config");
+    for want in [
+        "steps = 600",
+        "hidden = [32, 32]",
+        "batch_size = 16",
+        "eval_interval = 300",
+        "eval_episodes = 1",
+        "max_obs_delay = 7",
+        "drop_rate = 0.3",
+    ] {
+        assert!(config.contains(want), "{want} in {config}");
+    }
+    assert_eq!(lines(&run.join("checkpoints.jsonl")).len(), 2);
 }

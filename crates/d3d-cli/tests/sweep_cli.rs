@@ -647,7 +647,7 @@ fn rlrd_cells_train_online_per_rate_and_share_a_row() {
         "out = \"{out}\"\ndrop_rates = [0, 0.5]\nseeds = [0]\nepisodes = 2\njobs = 2\n\
          [[tasks]]\nenv = \"Hopper-v4\"\ndatasets = {{ random = \"{data}\" }}\n\
          [[algos]]\nlabel = \"BC\"\nalgo = \"bc\"\npreset = \"tiny\"\nsteps = 30\n\
-         [[algos]]\nlabel = \"RLRD\"\nalgo = \"rlrd\"\nsteps = 300\n",
+         [[algos]]\nlabel = \"RLRD\"\nalgo = \"rlrd\"\npreset = \"tiny\"\nsteps = 300\n",
         out = s(&out),
         data = s(&data),
     );
@@ -706,7 +706,9 @@ fn rlrd_cells_train_online_per_rate_and_share_a_row() {
         "--cell",
         "Hopper-v4/RLRD/seed0/mu0.5",
     ]));
-    assert!(out2.join("Hopper-v4/RLRD/seed0/mu0.5/results.json").is_file());
+    assert!(out2
+        .join("Hopper-v4/RLRD/seed0/mu0.5/results.json")
+        .is_file());
     fails(
         &d3d(&[
             "sweep",
@@ -718,11 +720,11 @@ fn rlrd_cells_train_online_per_rate_and_share_a_row() {
         "key `tasks[0].datasets.random`",
     );
 
-    let bad = text.replace("steps = 300\n", "steps = 300\npreset = \"cpu\"\n");
+    let bad = text.replace("steps = 300\n", "steps = 300\nestimation = [\"hold\"]\n");
     std::fs::write(&file, bad).expect("write");
     fails(
         &d3d(&["sweep", "--config", s(&file), "--dry-run"]),
-        "key `algos[1].preset`: not for algo = \"rlrd\"",
+        "key `algos[1].estimation`: not for algo = \"rlrd\"",
     );
 }
 

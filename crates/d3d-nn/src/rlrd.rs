@@ -217,6 +217,39 @@ pub struct RlrdRunConfig {
 }
 
 impl RlrdRunConfig {
+    /// A new run of `preset` on `env` at drop rate `rate` (the paper's protocol): `paper` is the
+    /// reference's 1M steps, `cpu` the same agent for 150k steps (≈ 1 h on one core under
+    /// drops), `tiny` a 32-wide agent for 600 steps (tests).
+    pub fn preset(preset: crate::Preset, env: &str, rate: f64) -> Self {
+        use crate::Preset;
+        let (steps, eval_interval, eval_episodes, checkpoint_interval) = match preset {
+            Preset::Paper => (1_000_000, 5_000, 10, 50_000),
+            Preset::Cpu => (150_000, 5_000, 10, 50_000),
+            Preset::Tiny => (600, 300, 2, 300),
+        };
+        let rlrd = match preset {
+            Preset::Paper | Preset::Cpu => RlrdConfig::default(),
+            Preset::Tiny => RlrdConfig {
+                hidden: vec![32, 32],
+                batch_size: 16,
+                start_steps: 200,
+                buffer_size: 10_000,
+                ..RlrdConfig::default()
+            },
+        };
+        Self {
+            env: env.to_string(),
+            use_contact_forces: None,
+            steps,
+            seed: 0,
+            eval_interval,
+            eval_episodes,
+            checkpoint_interval,
+            delays: DelaySettings::paper(rate),
+            rlrd,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), NnError> {
         self.delays.validate()?;
         let c = &self.rlrd;

@@ -70,7 +70,11 @@ pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
         }
         Algo::Bc => (BcConfig::preset(preset, env).train_steps, 0),
         Algo::Cql => (CqlConfig::preset(preset, env).train_steps, 0),
-        Algo::Td3 | Algo::Rlrd => (0, 0),
+        Algo::Rlrd => (
+            d3d_nn::rlrd::RlrdRunConfig::preset(preset, env, 0.0).steps,
+            0,
+        ),
+        Algo::Td3 => (0, 0),
     });
     a.steps.unwrap_or(train) + finetune
 }

@@ -28,10 +28,10 @@
 //! algo = "d3d"                     # required: d3d | dt | defog | cql | bc (trained offline on
 //!                                  # each dataset) | td3 (a frozen online policy, evaluated only)
 //!                                  # | rlrd (trained online, a run per seed and drop rate)
-//! preset = "cpu"                   # offline algos, required: paper | cpu | tiny
-//! steps = 150000                   # offline algos, optional: training steps (the preset's;
-//!                                  # DeFog: the masked phase, its fine-tuning follows); rlrd,
-//!                                  # required: environment steps of each run
+//! preset = "cpu"                   # trained algos (rlrd too), required: paper | cpu | tiny
+//! steps = 150000                   # trained algos, optional: training steps (the preset's;
+//!                                  # DeFog: the masked phase, its fine-tuning follows; rlrd:
+//!                                  # environment steps of each run)
 //! estimation = ["iterative", "direct"]  # d3d only, optional: how D3D fills a dropped frame
 //!                                  # (default all three: iterative, direct, hold)
 //! policy = "expert"                # td3 only, required: expert | medium (policies/ENV/) or a
@@ -75,8 +75,8 @@
 //! a seed's drop-rate cells together as one seed of one row. An `rlrd` algo is trained online,
 //! under each drop rate (the D3D paper's protocol for RLRD), with no dataset: a cell per
 //! (task, seed, μ), `<out>/<env>/<label>/seed<S>/mu<μ>/`, trained by `d3d train-online rlrd
-//! --drop-rate μ --steps N --seed S --out CELL/run --threads 1 [--resume]`, evaluated at μ, its
-//! row in every dataset's table of the task (like td3).
+//! --preset P --steps N --seed S --drop-rate μ --out CELL/run --threads 1 [--resume]`,
+//! evaluated at μ, its row in every dataset's table of the task (like td3).
 //! Cells run in this order: the evaluation-only cells first, then seed by seed (all tasks,
 //! datasets and algos of the first seed before any of the second), so the tables fill in early.
 //!
@@ -628,8 +628,8 @@ mod tests {
     }
 
     /// An rlrd algo trains online: a cell per (task, seed, drop rate) with no dataset, run as
-    /// `d3d train-online rlrd --drop-rate μ`, evaluated at μ only; it needs `steps` and takes
-    /// none of the offline keys.
+    /// `d3d train-online rlrd --preset P --steps N --drop-rate μ` (N: `steps`, else the
+    /// preset's), evaluated at μ only; it needs `preset` and takes none of the offline keys.
     #[test]
     fn rlrd_cells_train_online_per_drop_rate() {
         let dir = tempfile::tempdir().expect("tmp");
@@ -642,8 +642,11 @@ mod tests {
                 d = data.display()
             )
         };
-        let sw =
-            parse(&write(dir.path(), &sweep("steps = 5000")), Datasets::Needed).expect("parse");
+        let sw = parse(
+            &write(dir.path(), &sweep("preset = \"cpu\"\nsteps = 5000")),
+            Datasets::Needed,
+        )
+        .expect("parse");
         let cells = cells(&sw);
         let names: Vec<&str> = cells.iter().map(|c| c.name.as_str()).collect();
         assert_eq!(
@@ -658,6 +661,7 @@ mod tests {
             .collect();
         assert_eq!(&args[..2], ["train-online", "rlrd"]);
         for pair in [
+            ["--preset", "cpu"],
             ["--steps", "5000"],
             ["--seed", "1"],
             ["--drop-rate", "0.4"],
@@ -676,13 +680,27 @@ mod tests {
         );
         assert!(!eval.contains(&"--dataset".to_string()), "{eval:?}");
         assert_eq!(estimate::target_steps(&sw, &cells[0]), 5000);
+        // without `steps`, the preset's length
+        let sw = parse(
+            &write(dir.path(), &sweep("preset = \"tiny\"")),
+            Datasets::Needed,
+        )
+        .expect("parse");
+        assert_eq!(estimate::target_steps(&sw, &cells[0]), 600);
         for (extra, needle) in [
-            ("", "key `algos[0].steps`: missing"),
+            ("steps = 10", "key `algos[0].preset`: missing"),
             (
-                "steps = 10\npreset = \"cpu\"",
-                "key `algos[0].preset`: not for algo = \"rlrd\"",
+                "preset = \"cpu\"\nsteps = 0",
+                "key `algos[0].steps`: must be at least 1",
             ),
-            ("steps = 10\npolicy = \"expert\"", "key `algos[0].policy`"),
+            (
+                "preset = \"cpu\"\nestimation = [\"hold\"]",
+                "key `algos[0].estimation`: not for algo = \"rlrd\"",
+            ),
+            (
+                "preset = \"cpu\"\npolicy = \"expert\"",
+                "key `algos[0].policy`",
+            ),
         ] {
             let p = write(dir.path(), &sweep(extra));
             let e = format!("{:#}", parse(&p, Datasets::Needed).err().expect("an error"));

@@ -114,9 +114,12 @@ pub(crate) fn train_args(sw: &Sweep, cell: &Cell, resume: bool) -> Vec<OsString>
         // paper's, 7 when μ > 0)
         let mut v: Vec<OsString> = vec!["train-online".into(), a.algo.tag().into()];
         v.extend(["--env".into(), task.env.clone().into()]);
-        if let Some(s) = a.steps {
-            v.extend(["--steps".into(), s.to_string().into()]);
+        if let Some(p) = a.preset {
+            v.extend(["--preset".into(), p.name().into()]);
         }
+        // always the sweep's length, so a resumed run trains to it
+        let steps = crate::estimate::target_steps(sw, cell);
+        v.extend(["--steps".into(), steps.to_string().into()]);
         v.extend(["--seed".into(), cell.seed.unwrap_or(0).to_string().into()]);
         v.extend([
             "--drop-rate".into(),

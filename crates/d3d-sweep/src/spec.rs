@@ -490,27 +490,24 @@ pub(crate) fn parse(path: &Path, need: Datasets) -> Result<Sweep> {
             }
         } else if algo.trained_online() {
             let given = [
-                ("preset", preset.is_some()),
                 ("estimation", estimation.is_some()),
                 ("policy", policy.is_some()),
                 ("runs", runs.is_some()),
                 ("configs", configs.is_some()),
             ];
             if let Some((key, _)) = given.iter().find(|(_, has)| *has) {
-                return Err(a.error(
-                    key,
-                    "not for algo = \"rlrd\" (trained online: `steps` sets its length)",
-                ));
+                return Err(a.error(key, "not for algo = \"rlrd\" (trained online)"));
             }
-            match steps {
-                None => return Err(a.error("steps", "missing (online environment steps)")),
-                Some(0) => return Err(a.error("steps", "must be at least 1")),
-                Some(_) => {}
+            if preset.is_none() {
+                return Err(a.error("preset", "missing"));
+            }
+            if steps == Some(0) {
+                return Err(a.error("steps", "must be at least 1"));
             }
             AlgoSpec {
                 label,
                 algo,
-                preset: None,
+                preset,
                 steps,
                 estimation: vec![Estimation::Hold],
                 policy: None,
