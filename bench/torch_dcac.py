@@ -12,10 +12,15 @@ Usage (run with the test-only reference Python, .deps/pyref/bin/python, which ha
       alpha, kappa, beta [K+1,B] (as floats), rewards [K,B], terminals [B], eps [K,B,A].
       Writes the losses (`loss.critic`, `loss.actor`), every gradient (`grad.<d3d name>`) and
       every variable after the update (`after.<d3d name>`).
+  torch_dcac.py bench [--obs 11] [--act 3] [--buffer 1,8] [--batch 128] [--iters 30]
+      ms per update on random sub-trajectories (the reference's 2 x 256 nets), one thread and
+      two, as `d3d bench rlrd` times ours.
 """
 import argparse
+import json
 import pathlib
 import sys
+import time
 
 import torch
 import torch.nn as nn
@@ -108,6 +113,21 @@ def update(args):
             p.copy_(w[n])
     for p in target.parameters():
         p.requires_grad = False
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    out = train_step(model, target, opt, inp, args)
+    for n, p in {**ours, **names(target, "target")}.items():
+        out[f"after.{n}"] = p.detach().clone()
+    write_safetensors(args.out, out)
+
+
+def train_step(model, target, opt, inp, args):
+    """One `Agent.train`: the losses, one Adam step, the Polyak step of the target critics;
+    returns the losses and the gradients by d3d name."""
+    obs, acts = inp["obs"], inp["actions"]
+    k1, b, o = obs.shape
+    k, a_dim = k1 - 1, acts.shape[3]
+    hidden = model.actor.lin_mean.in_features
+    ours = names(model, "model")
     od, ad, beta = (inp[n].long() for n in ("alpha", "kappa", "beta"))
     rew, terminals, eps = inp["rewards"], inp["terminals"], inp["eps"]
     # the sampled trajectory as the reference's memory gives it: tuples of batched parts
@@ -172,7 +192,6 @@ def update(args):
                       + started * args.gamma * (loss_actor + s * mv))
     loss_actor = -loss_actor.mean(0)
 
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     opt.zero_grad()
     total = args.loss_alpha * loss_actor + (1 - args.loss_alpha) * loss_critic
     total.backward()
@@ -188,9 +207,44 @@ def update(args):
                 for part in ("weight", "bias"):
                     t = tgt[f"target.critic{c}.l{i}.{part}"]
                     t += args.tau * (ours[f"model.critic{c}.l{i}.{part}"] - t)
-    for n, p in {**ours, **names(target, "target")}.items():
-        out[f"after.{n}"] = p.detach().clone()
-    write_safetensors(args.out, out)
+    return out
+
+
+def bench(args):
+    """ms per update at each buffer length, batch and thread count, on random inputs shaped
+    as `d3d bench rlrd` makes them (delays that grow by one a step: cuts of every length)."""
+    res = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for k in [int(x) for x in args.buffer.split(",")]:
+            model, target = Model(args.obs, args.act, k, 256), Model(args.obs, args.act, k, 256)
+            target.load_state_dict(model.state_dict())
+            for p in target.parameters():
+                p.requires_grad = False
+            opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+            b = args.batch
+            alpha = torch.tensor([[(j + i) % k for j in range(b)] for i in range(k + 1)])
+            inp = {
+                "obs": torch.randn(k + 1, b, args.obs),
+                "actions": torch.rand(k + 1, b, k, args.act) * 2 - 1,
+                "alpha": alpha.float(), "kappa": torch.zeros(k + 1, b),
+                "beta": torch.ones(k + 1, b), "rewards": torch.randn(k, b),
+                "terminals": torch.zeros(b),
+            }
+
+            def step():
+                inp["eps"] = torch.randn(k, b, args.act)
+                train_step(model, target, opt, inp, args)
+
+            for _ in range(5):
+                step()
+            t0 = time.perf_counter()
+            for _ in range(args.iters):
+                step()
+            ms = (time.perf_counter() - t0) / args.iters * 1e3
+            res.append({"threads": threads, "buffer": k, "batch": b, "update_ms": ms})
+    print(json.dumps({"torch": torch.__version__, "obs": args.obs, "act": args.act,
+                      "results": res}))
 
 
 def main():
@@ -203,10 +257,21 @@ def main():
     for flag, d in [("--lr", 3e-4), ("--gamma", 0.99), ("--tau", 0.005),
                     ("--reward-scale", 5.0), ("--entropy-scale", 1.0), ("--loss-alpha", 0.2)]:
         u.add_argument(flag, type=float, default=d)
+    bn = sub.add_parser("bench")
+    bn.add_argument("--obs", type=int, default=11)
+    bn.add_argument("--act", type=int, default=3)
+    bn.add_argument("--buffer", default="1,8")
+    bn.add_argument("--batch", type=int, default=128)
+    bn.add_argument("--iters", type=int, default=30)
+    for flag, d in [("--gamma", 0.99), ("--tau", 0.005), ("--reward-scale", 5.0),
+                    ("--entropy-scale", 1.0), ("--loss-alpha", 0.2)]:
+        bn.add_argument(flag, type=float, default=d)
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.cmd == "update":
         update(args)
+    else:
+        bench(args)
 
 
 if __name__ == "__main__":

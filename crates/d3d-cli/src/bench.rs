@@ -30,6 +30,118 @@ pub enum BenchCommand {
     /// Milliseconds per CQL update (CORL's 3×256 nets, 10 sampled actions) at each batch size
     /// and libtorch thread count; `bench/torch_cql.py bench` times PyTorch on the same update.
     Cql(CqlBenchArgs),
+    /// Milliseconds per RLRD (DC/AC) update (2×256 nets, batch 128) for each buffer length K
+    /// and libtorch thread count; `bench/torch_dcac.py bench` times PyTorch on the same update.
+    Rlrd(RlrdBenchArgs),
+}
+
+#[derive(Args)]
+pub struct RlrdBenchArgs {
+    /// Gymnasium ID whose dims the networks take.
+    #[arg(long, default_value = "Hopper-v4")]
+    env: String,
+    /// Comma-separated libtorch thread counts.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    threads: Vec<usize>,
+    /// Comma-separated buffer lengths K (1: no delays; 8: drops with delays up to 7).
+    #[arg(long, value_delimiter = ',', default_value = "1,8")]
+    buffer: Vec<usize>,
+    /// Sub-trajectories per update (the reference's 128).
+    #[arg(long, default_value_t = 128)]
+    batch: usize,
+    /// Timed updates per row (after 5 warm-up updates).
+    #[arg(long, default_value_t = 30)]
+    iters: usize,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn rlrd_bench(args: &RlrdBenchArgs) -> Result<()> {
+    use d3d_nn::rlrd::{nstep_len, Dcac, Dims, RlrdConfig, TrajBatch};
+    use tch::{Kind, Tensor};
+    anyhow::ensure!(args.iters > 0, "--iters: must be at least 1");
+    anyhow::ensure!(args.batch > 0, "--batch: must be at least 1");
+    let spec = d3d_mujoco::make(&args.env, &EnvOptions::default())
+        .context("--env")?
+        .spec()
+        .clone();
+    let mut rows = Vec::new();
+    for &threads in &args.threads {
+        anyhow::ensure!(threads > 0, "--threads: must be at least 1");
+        d3d_nn::set_threads(threads).context("--threads")?;
+        for &k in &args.buffer {
+            anyhow::ensure!(
+                (1..=d3d_nn::rlrd::MAX_DELAY + 1).contains(&k),
+                "--buffer {k}: must be in 1..={}",
+                d3d_nn::rlrd::MAX_DELAY + 1
+            );
+            let dims = Dims {
+                obs: spec.obs_dim,
+                act: spec.act_dim,
+                buffer: k,
+            };
+            let cfg = RlrdConfig {
+                batch_size: args.batch,
+                ..RlrdConfig::default()
+            };
+            let mut dcac = Dcac::new(cfg, dims, 0, tch::Device::Cpu)?;
+            let opts = (Kind::Float, tch::Device::Cpu);
+            let (k1, b, ki) = (k as i64 + 1, args.batch as i64, k as i64);
+            // delays that grow by one a step from a random start: cuts of every length
+            let alpha: Vec<i64> = (0..k1)
+                .flat_map(|i| (0..b).map(move |j| (j + i) % ki))
+                .collect();
+            let nstep = (0..b)
+                .map(|j| {
+                    let total: Vec<usize> = (0..k1).map(|i| ((j + i) % ki + 1) as usize).collect();
+                    nstep_len(&total)
+                })
+                .collect();
+            let hot = |v: &[i64]| Tensor::from_slice(v).one_hot(ki).to_kind(Kind::Float);
+            let batch = TrajBatch {
+                obs: Tensor::randn([k1, b, dims.obs as i64], opts),
+                actions: Tensor::rand([k1, b, ki, dims.act as i64], opts) * 2.0 - 1.0,
+                alpha: hot(&alpha).view([k1, b, ki]),
+                kappa: hot(&vec![0; (k1 * b) as usize]).view([k1, b, ki]),
+                rewards: Tensor::randn([ki, b], opts),
+                terminal: Tensor::zeros([b], opts),
+                nstep,
+            };
+            for i in 0..5 {
+                let eps = dcac.update_noise(args.batch, 0, i);
+                dcac.update(&batch, &eps)?;
+            }
+            let mut i = 5;
+            let ms = time_ms(args.iters, || {
+                let eps = dcac.update_noise(args.batch, 0, i);
+                i += 1;
+                dcac.update(&batch, &eps)?;
+                Ok(())
+            })?;
+            rows.push(serde_json::json!({
+                "threads": threads, "buffer": k, "batch": args.batch, "update_ms": ms
+            }));
+        }
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({ "env": args.env, "results": rows })
+        );
+    } else {
+        println!("RLRD (DC/AC) update, {} dims, 2×256 nets", args.env);
+        for r in &rows {
+            println!(
+                "  threads {}  K {:>2}  batch {}  {:.1} ms/update",
+                r["threads"],
+                r["buffer"],
+                r["batch"],
+                r["update_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -234,6 +346,7 @@ pub fn run(cmd: &BenchCommand) -> Result<()> {
         BenchCommand::Env(a) => env_bench(a),
         BenchCommand::Td3(a) => td3_bench(a),
         BenchCommand::Cql(a) => cql_bench(a),
+        BenchCommand::Rlrd(a) => rlrd_bench(a),
         BenchCommand::D3d(a) => d3d_bench(a),
     }
 }
