@@ -55,11 +55,12 @@ enum Command {
     Dataset(dataset::DatasetCommand),
     /// Train an offline agent on a dataset (D3D: diffusion planner + inverse dynamics).
     Train(train::TrainArgs),
-    /// Train an online agent (TD3: the paper's TD3 baseline and the data-collection policy).
+    /// Train an online agent (TD3: the paper's TD3 baseline and the data-collection policy;
+    /// RLRD: the paper's delay-aware baseline).
     #[command(subcommand)]
     TrainOnline(train_online::TrainOnlineCommand),
     /// Benchmarks: env steps per second (`env`), D3D's training step and decision latency
-    /// (`d3d`), TD3 (`td3`).
+    /// (`d3d`), the TD3, CQL and RLRD updates (`td3`, `cql`, `rlrd`).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Run an experiment grid from a sweep file (tasks × datasets × algos × seeds under drops):

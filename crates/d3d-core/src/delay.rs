@@ -154,6 +154,8 @@ pub struct DelayEnv<E: Env> {
     prev_action_idx: usize,
     cum_reward_remote: f64,
     cum_reward_brain: f64,
+    /// Draws to replay instead of the seeded ones ([`DelayEnv::replay_draws`]).
+    script: Option<VecDeque<usize>>,
 }
 
 /// SplitMix64-style mix of a seed and an episode seed.
@@ -197,8 +199,26 @@ impl<E: Env> DelayEnv<E> {
             prev_action_idx: 0,
             cum_reward_remote: 0.0,
             cum_reward_brain: 0.0,
+            script: None,
             cfg,
         })
+    }
+
+    /// Replays `draws` as the delays instead of drawing them: each κ (one per action sent
+    /// after reset) and each uniform α (one per observation sent, the reset's filling ones
+    /// included), in the order the reference's `RandomDelayWrapper` draws them, so a run can be
+    /// compared step by step with `wrappers_rd.py` fed the same draws. Past their end the
+    /// seeded draws resume.
+    pub fn replay_draws(&mut self, draws: impl IntoIterator<Item = usize>) {
+        self.script = Some(draws.into_iter().collect());
+    }
+
+    /// The next delay in `range`: a replayed draw (clamped into it) or a seeded one.
+    fn draw(&mut self, range: std::ops::Range<usize>) -> usize {
+        match self.script.as_mut().and_then(VecDeque::pop_front) {
+            Some(d) => d.clamp(range.start, range.end.saturating_sub(1)),
+            None => self.rng.random_range(range),
+        }
     }
 
     pub fn spec(&self) -> &EnvSpec {
@@ -217,7 +237,7 @@ impl<E: Env> DelayEnv<E> {
         let kappa = if init {
             0
         } else {
-            self.rng.random_range(self.cfg.min_act..self.cfg.sup_act)
+            self.draw(self.cfg.min_act..self.cfg.sup_act)
         };
         self.action_arrivals.push_front(self.t + kappa as i64);
         self.action_arrivals.truncate(self.cfg.sup_act);
@@ -242,7 +262,8 @@ impl<E: Env> DelayEnv<E> {
     fn send_observation(&mut self, packet: Packet, init: bool) {
         let arrival = match (&self.cfg.obs, self.drops.as_mut()) {
             (ObsDelay::Uniform { min }, _) => {
-                Some(self.t + self.rng.random_range(*min..self.cfg.sup_obs) as i64)
+                let range = *min..self.cfg.sup_obs;
+                Some(self.t + self.draw(range) as i64)
             }
             (ObsDelay::Drops(_), Some(p)) => {
                 let dropped = !init && p.next_flag();
