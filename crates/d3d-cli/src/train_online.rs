@@ -144,17 +144,7 @@ fn td3(a: &Td3Args) -> Result<()> {
         records.len(),
         a.out.display()
     );
-    for r in &records {
-        println!(
-            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}{}",
-            r.step,
-            r.eval_return_mean,
-            r.eval_return_ci95,
-            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}")),
-            r.eval_success_rate
-                .map_or(String::new(), |s| format!("  success {:.0}%", 100.0 * s))
-        );
-    }
+    print_records(&records);
     if let Some(file) = &a.save_replay {
         save_replay(&a.out, file).with_context(|| format!("--save-replay {}", file.display()))?;
     }
@@ -441,7 +431,13 @@ fn rlrd(a: &RlrdArgs) -> Result<()> {
         records.len(),
         a.out.display()
     );
-    for r in &records {
+    print_records(&records);
+    Ok(())
+}
+
+/// One line per saved policy: its step and evaluated return.
+fn print_records(records: &[d3d_nn::online::CheckpointRecord]) {
+    for r in records {
         println!(
             "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}{}",
             r.step,
@@ -452,5 +448,4 @@ fn rlrd(a: &RlrdArgs) -> Result<()> {
                 .map_or(String::new(), |s| format!("  success {:.0}%", 100.0 * s))
         );
     }
-    Ok(())
 }

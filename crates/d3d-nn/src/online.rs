@@ -124,7 +124,7 @@ impl Agent for Greedy<'_> {
 }
 
 /// Evaluation seeds, apart from the training episodes'.
-fn eval_seeds(n: usize) -> Vec<u64> {
+pub(crate) fn eval_seeds(n: usize) -> Vec<u64> {
     (0..n as u64).map(|i| 1_000_000 + i).collect()
 }
 

@@ -26,7 +26,7 @@
 //! return of each `policy_<step>.safetensors`, and `state/` (networks, Adam moments, the
 //! replay and the RNG) from which a killed run resumes; the episode in progress restarts.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use d3d_core::delay::{to_bounds, Augmented, DelayConfig, DelayEnv, DropTracker, ObsDelay};
@@ -39,6 +39,8 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 use crate::adam::Adam;
+/// The checkpoint records of a run folder are TD3's ([`crate::online`]).
+pub use crate::online::{read_checkpoints, CheckpointRecord};
 pub use crate::training::TrainError;
 use crate::training::{append_jsonl, run_err, soft_update, truncate_jsonl, write_atomic};
 use crate::NnError;
@@ -966,18 +968,6 @@ pub struct Progress {
     pub last_eval: Option<f64>,
 }
 
-/// One line of `checkpoints.jsonl`.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct CheckpointRecord {
-    pub step: usize,
-    pub file: String,
-    pub eval_return_mean: f64,
-    pub eval_return_ci95: f64,
-    pub eval_normalized: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub eval_success_rate: Option<f64>,
-}
-
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ResumeState {
     step: usize,
@@ -986,18 +976,13 @@ struct ResumeState {
     rng: ChaCha8Rng,
 }
 
-/// Evaluation seeds, apart from the training episodes'.
-fn eval_seeds(n: usize) -> Vec<u64> {
-    (0..n as u64).map(|i| 1_000_000 + i).collect()
-}
-
 /// Deterministic episodes in `envs` (their own delays), batched: the true returns' mean and
 /// 95% CI, and the success rate where the task has one.
 pub fn evaluate<E: Env>(
     dcac: &Dcac,
     envs: &mut [DelayEnv<E>],
 ) -> Result<(MeanCi, Option<f64>), TrainError> {
-    let seeds = eval_seeds(envs.len());
+    let seeds = crate::online::eval_seeds(envs.len());
     let mut states: Vec<Augmented> = envs
         .iter_mut()
         .zip(&seeds)
@@ -1233,15 +1218,6 @@ pub fn train_rlrd<E: Env>(
         });
     }
     Ok(records)
-}
-
-/// The checkpoint records of a run folder.
-pub fn read_checkpoints(dir: &Path) -> Result<Vec<CheckpointRecord>, TrainError> {
-    let p: PathBuf = dir.join("checkpoints.jsonl");
-    let text = std::fs::read_to_string(&p).map_err(|e| run_err(&p, e))?;
-    text.lines()
-        .map(|l| serde_json::from_str(l).map_err(|e| run_err(&p, e)))
-        .collect()
 }
 
 /// The config of an RLRD run folder.
