@@ -252,7 +252,8 @@ pub(crate) fn markdown(r: &Report) -> String {
          mean over the training seeds of each seed's mean ± 95% CI (Student t over the \
          seeds); a method with one seed done shows the CI over its episodes instead. \
          {} episodes per setting, eval seed {}. Frozen online policies (td3) are one cell per \
-         task, the same in each dataset's table. Written by `d3d sweep`.\n",
+         task, online-trained ones (rlrd) a run per task, seed and drop rate, both the same in \
+         each dataset's table. Written by `d3d sweep`.\n",
         r.config, r.episodes, r.eval_seed
     );
     for t in &r.tables {
