@@ -937,7 +937,12 @@ impl TrajReplay {
         let d = self.dims;
         let w = d.buffer * d.act;
         let n = reward.len();
-        if obs.len() != n * d.obs || acts.len() != n * w || n > self.capacity {
+        let per_state = [alpha.len(), kappa.len(), beta.len(), flags.len(), ep.len()];
+        if obs.len() != n * d.obs
+            || acts.len() != n * w
+            || n > self.capacity
+            || per_state.iter().any(|l| *l != n)
+        {
             return Err(NnError::file(
                 path,
                 "replay shapes do not fit the run's dims",
