@@ -159,7 +159,12 @@ scancel "$(squeue -h -o %i | head -1 | cut -d_ -f1)"
 wait_queue 60
 [ ! -f "long/$CELL/results.json" ] || fail "the cancelled cell finished before it was cancelled"
 step=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$state")
-# partial, or failed where the sweep process saw its trainer killed before it was killed itself
+# partial, or failed where the sweep process saw its trainer killed before it was killed itself;
+# sacct can report the cancelled task as running for a moment after squeue has let it go
+for _ in $(seq 30); do
+    "$D3D" sweep --config long.toml --status | grep -qE "^(partial|failed) " && break
+    sleep 1
+done
 "$D3D" sweep --config long.toml --status | grep -qE "^(partial|failed) " || fail "cancelled cell: $("$D3D" sweep --config long.toml --status)"
 "$D3D" sweep --config long.toml --runner slurm > /dev/null
 wait_queue 900
