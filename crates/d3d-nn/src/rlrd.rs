@@ -510,16 +510,8 @@ impl Dcac {
         let critics = Critics::new(&vs.root(), &cdims);
         let mut target_vs = nn::VarStore::new(device);
         let target = Critics::new(&target_vs.root(), &cdims);
-        // the target store holds the critics only: copy them by name
-        let src = vs.variables();
-        tch::no_grad(|| {
-            for (name, mut t) in target_vs.variables() {
-                if let Some(s) = src.get(&name) {
-                    t.copy_(s);
-                }
-            }
-        });
-        let _ = &mut target_vs;
+        // the target store holds the critics only: τ = 1 copies them by name
+        soft_update(&mut target_vs, &vs, 1.0);
         let opt = Adam::new(&vs, |_, _| false);
         Ok(Self {
             cfg,
