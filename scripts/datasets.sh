@@ -15,6 +15,10 @@
 # episodes of the DAPG policy, seed 1000). The demonstrations and the BC run are kept as
 # data/<env>-demos.hdf5 and runs/bc-<env>-demos/.
 # THREADS=1 passes `--threads 1` to collect (beside other busy jobs; the arrays are the same).
+# NOISE=σ collects the locomotion levels with Gaussian action noise σ (a fraction of the action
+# half-range, `d3d collect --noise`) as data/<env>-<level>-noise<σ>.hdf5, rows `<level>-noise<σ>`:
+# D4RL's MuJoCo data sample their SAC policies' actions, where the plain levels act
+# deterministically (docs/datasets.md, "Action noise"). Adroit levels ignore it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D3D=./target/release/d3d
@@ -24,6 +28,7 @@ SEED=${SEED:-0}
 # the BC run's steps (its `cpu` preset: 100k); small values make a smoke run
 EPISODES=${EPISODES:-5000}
 DEMOS=${DEMOS:-25}
+NOISE=${NOISE:-}
 bc_steps=()
 if [ -n "${BC_STEPS:-}" ]; then bc_steps=(--steps "$BC_STEPS"); fi
 mkdir -p data docs
@@ -45,8 +50,13 @@ for env in "${envs[@]}"; do
     # Adroit: 5000 episodes (200 steps, pen 100), and 25 of them as the demonstrations
     limit=200
     case $env in AdroitHandPen*) limit=100 ;; esac
+    # locomotion under NOISE: its own files and rows
+    suffix="" noise=""
+    if [ -n "$NOISE" ] && [ "${env#AdroitHand}" = "$env" ]; then
+        suffix=-noise$NOISE noise=" --noise $NOISE"
+    fi
     for level in "${levels[@]}"; do
-        out=data/$lower-$level.hdf5
+        out=data/$lower-$level$suffix.hdf5
         start=$(date +%s)
         if [ "${env#AdroitHand}" != "$env" ] && [ $level = expert ]; then
             cmd="d3d collect --env $env --policy dapg-sample --transitions $((EPISODES * limit)) --seed $SEED --out $out"
@@ -59,19 +69,19 @@ for env in "${envs[@]}"; do
             $D3D train --algo bc --env "$env" --dataset "$demos" --preset cpu --seed 0 --out "$bc" "${resume[@]}" "${bc_steps[@]}" "${threads[@]}"
             cmd="d3d collect --env $env --mix $bc/policy.safetensors,dataset:$demos --transitions $((EPISODES * limit / 2)) --seed $SEED --out $out"
         elif [ $level = medium-expert ]; then
-            cmd="d3d collect --env $env --mix medium,expert --transitions $N --seed $SEED ${extra[*]} --out $out"
+            cmd="d3d collect --env $env --mix medium,expert --transitions $N --seed $SEED${noise} ${extra[*]} --out $out"
         else
-            cmd="d3d collect --env $env --policy $level --transitions $N --seed $SEED ${extra[*]} --out $out"
+            cmd="d3d collect --env $env --policy $level --transitions $N --seed $SEED${noise} ${extra[*]} --out $out"
         fi
         $D3D ${cmd#d3d } "${threads[@]}"
         secs=$(( $(date +%s) - start ))
         info=$($D3D dataset info "$out" --env "$env" --json)
-        printf '%s\t%s\t%s\t%s\t%s\n' "$env" "$level" "$info" "$cmd" "$secs" >> "$rows.new"
+        printf '%s\t%s\t%s\t%s\t%s\n' "$env" "$level$suffix" "$info" "$cmd" "$secs" >> "$rows.new"
     done
 done
 mv "$rows.new" "$rows"
-# the rows of these envs in the table between the markers of docs/datasets.md are replaced;
-# other envs' rows and the rest of the file are kept
+# the rows of these (env, level) pairs in the table between the markers of docs/datasets.md
+# are replaced; other rows and the rest of the file are kept
 python3 - "$rows" <<'PY'
 import json, sys
 rows = [l.rstrip("\n").split("\t") for l in open(sys.argv[1]) if l.strip()]
@@ -92,9 +102,12 @@ if begin not in doc or end not in doc:
     sys.exit("docs/datasets.md: the table markers are missing; add\n" + begin + "\n" + end)
 head, rest = doc.split(begin, 1)
 old, tail = rest.split(end, 1)
-# rows of envs this run did not make are kept
-made = {r[0] for r in rows}
-kept = [l for l in old.strip().splitlines()[2:] if l.split("|")[1].strip() not in made]
+# rows of (env, level) pairs this run did not make are kept
+made = {(r[0], r[1]) for r in rows}
+def key(line):
+    cells = line.split("|")
+    return (cells[1].strip(), cells[2].strip())
+kept = [l for l in old.strip().splitlines()[2:] if key(l) not in made]
 # rows written before the success column get one
 def with_success(line):
     cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -102,7 +115,7 @@ def with_success(line):
         cells.insert(6, "–")
     return "| " + " | ".join(cells) + " |"
 kept = [with_success(l) for l in kept]
-table = table[:2] + sorted(kept + table[2:], key=lambda l: l.split("|")[1].strip())
+table = table[:2] + sorted(kept + table[2:], key=lambda l: key(l)[0])
 open("docs/datasets.md", "w").write(head + begin + "\n" + "\n".join(table) + "\n" + end + tail)
 print("\n".join(table))
 PY
