@@ -126,11 +126,16 @@ fn main() -> anyhow::Result<()> {
     let expert = ActorPolicy::load(&expert_path, tch::Device::Cpu)?;
     let mut planner = DiffusionPlanner::new(model);
     planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
+    let samples: usize = std::env::var("CLOSED_LOOP_SAMPLES").map_or(Ok(1), |v| v.parse())?;
+    anyhow::ensure!(
+        samples >= 1,
+        "CLOSED_LOOP_SAMPLES: at least 1, got {samples}"
+    );
     let recorder = Recorder {
         inner: planner,
         inject: None,
         last_next: None,
-        samples: std::env::var("CLOSED_LOOP_SAMPLES").map_or(Ok(1), |v| v.parse())?,
+        samples,
     };
     let mut agent = D3dAgent::new(recorder, Estimation::Iterative)?;
     tch::manual_seed(0);
