@@ -75,32 +75,25 @@ impl Planner for Recorder {
     }
 }
 
+/// Sums of a block's rows: plan→actual, plan→expert, a→expert, f(s'_e).
 #[derive(Default, Clone, Copy)]
 struct Acc {
     n: f64,
-    plan_actual: f64,
-    plan_expert: f64,
-    act_expert: f64,
-    inv_expert: f64,
+    sums: [f64; 4],
 }
 
 impl Acc {
     fn add(&mut self, r: &[f64; 4]) {
         self.n += 1.0;
-        self.plan_actual += r[0];
-        self.plan_expert += r[1];
-        self.act_expert += r[2];
-        self.inv_expert += r[3];
+        for (s, x) in self.sums.iter_mut().zip(r) {
+            *s += x;
+        }
     }
     fn line(&self, what: &str) -> String {
-        let m = |x: f64| x / self.n.max(1.0);
+        let m = self.sums.map(|x| x / self.n.max(1.0));
         format!(
             "{what:>12} {:>5}  {:>11.4}  {:>11.4}  {:>9.4}  {:>8.4}",
-            self.n,
-            m(self.plan_actual),
-            m(self.plan_expert),
-            m(self.act_expert),
-            m(self.inv_expert)
+            self.n, m[0], m[1], m[2], m[3]
         )
     }
 }
@@ -158,7 +151,6 @@ fn main() -> anyhow::Result<()> {
     // planned s_{t+1} against the expert's, and the raw error of holding s_t
     let d = spec.obs_dim;
     let (mut dim_norm, mut dim_raw, mut dim_hold) = (vec![0.0; d], vec![0.0; d], vec![0.0; d]);
-    let mut steps_seen = 0.0_f64;
     let block = 100;
     let mut blocks: Vec<Acc> = Vec::new();
     let (mut before_fall, mut rest) = (Acc::default(), Acc::default());
@@ -188,16 +180,18 @@ fn main() -> anyhow::Result<()> {
                 .inner
                 .inverse(&[(obs.clone(), s_e.clone())])?
                 .remove(0);
+            let mut plan_expert = 0.0;
             for j in 0..d {
                 let (p, e) = (planned[j], s_e[j]);
-                dim_norm[j] += (norm.normalize_one(j, p) - norm.normalize_one(j, e)).powi(2);
+                let sq = (norm.normalize_one(j, p) - norm.normalize_one(j, e)).powi(2);
+                plan_expert += sq;
+                dim_norm[j] += sq;
                 dim_raw[j] += (p - e).abs();
                 dim_hold[j] += (obs[j] - e).abs();
             }
-            steps_seen += 1.0;
             rows.push([
                 nmse(&planned, &step.obs),
-                nmse(&planned, &s_e),
+                plan_expert / d as f64,
                 amse(&a, &a_e),
                 amse(&f_e, &a_e),
             ]);
@@ -238,7 +232,8 @@ fn main() -> anyhow::Result<()> {
     println!("{}", rest.line("other"));
     let mut worst: Vec<usize> = (0..d).collect();
     worst.sort_by(|i, j| dim_norm[*j].total_cmp(&dim_norm[*i]));
-    let z = steps_seen.max(1.0);
+    // every step is in exactly one of the two
+    let z = (before_fall.n + rest.n).max(1.0);
     let worst: Vec<String> = worst[..5.min(d)]
         .iter()
         .map(|&j| {
