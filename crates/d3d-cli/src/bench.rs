@@ -527,6 +527,14 @@ fn config_model(
         },
         return_scale: 1.0,
         step: 0,
+        // random weights: unit step statistics cost what fitted ones do
+        differences: (cfg.plan_space == d3d_nn::d3d::PlanSpace::Differences).then(|| {
+            d3d_nn::d3d::StepStats {
+                mean: vec![0.0; obs],
+                std: vec![1.0; obs],
+                max: vec![5.0; obs],
+            }
+        }),
     };
     Ok(d3d_nn::d3d::D3dModel::new(&cfg, meta, device)?)
 }

@@ -119,7 +119,50 @@ pub struct D3dConfig {
     /// (DiffuserLite's coarse-to-fine planning, two levels); absent: one level, as DD.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub coarse: Option<CoarseConfig>,
+    /// What the diffused sequence holds: `states` (DD, the default; a config without the key
+    /// is one) or `differences`, see [`PlanSpace`].
+    #[serde(default, skip_serializing_if = "PlanSpace::is_states")]
+    pub plan_space: PlanSpace,
 }
+
+/// The sequence the noise model denoises.
+///
+/// `states`: the normalized states s_t, ..., s_{t+H−1} (DD). `differences`: the first state,
+/// then the steps s_{k+1} − s_k standardized per dimension (mean and std fitted on the
+/// dataset's consecutive normalized states, saved in `model.json`), so a planned state is the
+/// current one plus the planned steps: the plan starts where the history ends by construction,
+/// and a joint angle moves by a step the size the data move it by. The history is inpainted in
+/// the same form (its first state and its steps). With `sampler.clip_denoised`, x̂_0 is clipped
+/// to the data's largest standardized step per dimension (the states' [−1, 1] in this space)
+/// and the summed states to [−1, 1]. One level only (a coarse plan's end point would be a sum
+/// of steps, not a position to inpaint).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanSpace {
+    #[default]
+    States,
+    Differences,
+}
+
+impl PlanSpace {
+    pub fn is_states(&self) -> bool {
+        *self == PlanSpace::States
+    }
+}
+
+/// Per-dimension mean and std of s_{k+1} − s_k over the dataset's consecutive normalized
+/// states (a model with `plan_space = "differences"`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepStats {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    /// The largest |step − mean| / std per dimension (the sampler's clip bound).
+    pub max: Vec<f64>,
+}
+
+/// Steps smaller than this (in normalized units) are taken as this: a dimension that never
+/// moves is not blown up by its std.
+const MIN_STEP_STD: f64 = 1e-4;
 
 fn one() -> f64 {
     1.0
@@ -206,6 +249,7 @@ impl Preset {
             target_return: 0.9,
             seed: 0,
             coarse: None,
+            plan_space: PlanSpace::States,
         };
         // the paper's Adroit horizons (Table II): pen 20, the other hand tasks 40
         let adroit = if env.starts_with("AdroitHandPen") {
@@ -361,6 +405,13 @@ impl D3dConfig {
             return bad("inverse dynamics layers and hidden must be positive".into());
         }
         if let Some(k) = &self.coarse {
+            if self.plan_space == PlanSpace::Differences {
+                return bad(
+                    "plan_space = \"differences\" plans one level: remove [coarse] or plan \
+                     states"
+                        .into(),
+                );
+            }
             at_most("coarse.tokens", k.tokens, SEQUENCE)?;
             at_most("coarse.stride", k.stride, SEQUENCE)?;
             if k.stride < 2 || k.tokens < 2 {
@@ -431,6 +482,9 @@ pub struct ModelMeta {
     pub return_scale: f64,
     /// Training steps done when saved.
     pub step: usize,
+    /// The step statistics of a `plan_space = "differences"` model (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub differences: Option<StepStats>,
 }
 
 /// One training batch: state windows with returns and history lengths, and transition pairs.
@@ -604,6 +658,8 @@ pub struct D3dModel {
     ema_inv: InverseDynamics,
     /// The coarse level's noise model and its EMA copy.
     coarse: Option<(Denoiser, Denoiser)>,
+    /// With `plan_space = "differences"`: the step mean, std and clip bound, [1, 1, obs] each.
+    steps: Option<(Tensor, Tensor, Tensor)>,
     opt: Adam,
     schedule: BetaSchedule,
 }
@@ -627,6 +683,28 @@ impl D3dModel {
                 meta.obs_dim
             )));
         }
+        let steps = match (cfg.plan_space, &meta.differences) {
+            (PlanSpace::States, _) => None,
+            (PlanSpace::Differences, Some(st))
+                if [&st.mean, &st.std, &st.max]
+                    .iter()
+                    .all(|v| v.len() == meta.obs_dim) =>
+            {
+                let t = |v: &[f64]| {
+                    Tensor::from_slice(&v.iter().map(|x| *x as f32).collect::<Vec<f32>>())
+                        .view([1, 1, meta.obs_dim as i64])
+                        .to_device(device)
+                };
+                Some((t(&st.mean), t(&st.std), t(&st.max)))
+            }
+            (PlanSpace::Differences, _) => {
+                return Err(NnError::Invalid(format!(
+                    "model: plan_space = \"differences\" needs the step statistics of {} \
+                     dims in its metadata",
+                    meta.obs_dim
+                )))
+            }
+        };
         tch::manual_seed(cfg.seed as i64);
         let (obs, act) = (meta.obs_dim as i64, meta.act_dim as i64);
         let vs = VarStore::new(device);
@@ -678,9 +756,32 @@ impl D3dModel {
             ema_unet,
             ema_inv,
             coarse,
+            steps,
             opt,
             schedule,
         })
+    }
+
+    /// States [B, L, obs] (normalized) -> the sequence the noise model denoises (the same
+    /// under `plan_space = "states"`; the first state and the standardized steps otherwise).
+    pub fn encode(&self, x: &Tensor) -> Tensor {
+        let Some((mean, std, _)) = &self.steps else {
+            return x.shallow_clone();
+        };
+        let l = x.size()[1];
+        let d = (x.narrow(1, 1, l - 1) - x.narrow(1, 0, l - 1) - mean) / std;
+        Tensor::cat(&[&x.narrow(1, 0, 1), &d], 1)
+    }
+
+    /// The inverse of [`Self::encode`]: each state is the first one plus the steps before it.
+    pub fn decode(&self, z: &Tensor) -> Tensor {
+        let Some((mean, std, _)) = &self.steps else {
+            return z.shallow_clone();
+        };
+        let l = z.size()[1];
+        let first = z.narrow(1, 0, 1);
+        let moved = (z.narrow(1, 1, l - 1) * std + mean).cumsum(1, Kind::Float);
+        Tensor::cat(&[&first, &(&first + moved)], 1)
     }
 
     /// Trainable parameters: (noise models of every level, inverse dynamics).
@@ -701,13 +802,17 @@ impl D3dModel {
     /// The normalizer and return scale of `ds` under `cfg` (the model's [`ModelMeta`]).
     pub fn fit_meta(ds: &Dataset, cfg: &D3dConfig) -> ModelMeta {
         let seq = SequenceData::new(ds, 1, &cfg.returns);
+        let normalizer = Normalizer::fit(cfg.normalizer, &ds.observations, ds.obs_dim);
+        let differences =
+            (cfg.plan_space == PlanSpace::Differences).then(|| step_stats(ds, &seq, &normalizer));
         ModelMeta {
             env: cfg.env.clone(),
             obs_dim: ds.obs_dim,
             act_dim: ds.act_dim,
-            normalizer: Normalizer::fit(cfg.normalizer, &ds.observations, ds.obs_dim),
+            normalizer,
             return_scale: seq.return_scale,
             step: 0,
+            differences,
         }
     }
 
@@ -727,7 +832,8 @@ impl D3dModel {
         let c = self.cfg.history as i64;
         let h = self.cfg.horizon as i64;
         let bsz = b.states.size()[0];
-        let inpaint = Inpaint::prefix(&b.states.narrow(1, 0, c), &b.history, h)?
+        let x0 = self.encode(&b.states);
+        let inpaint = Inpaint::prefix(&x0.narrow(1, 0, c), &b.history, h)?
             .with_next_weight(self.cfg.next_state_weight);
         let inpaint = match &self.cfg.coarse {
             // the fine plan's end point: the state `stride` steps after the current one
@@ -744,7 +850,7 @@ impl D3dModel {
             let r = &b.returns;
             let model = |x: &Tensor, t: &Tensor| unet.forward(x, t, Some(r), false, true);
             self.schedule
-                .p_losses(&model, self.cfg.prediction, &b.states, &t, Some(&inpaint))
+                .p_losses(&model, self.cfg.prediction, &x0, &t, Some(&inpaint))
         };
         let coarse = match (&self.coarse, &b.coarse) {
             (Some((unet, _)), Some((states, r))) => {
@@ -823,6 +929,26 @@ impl D3dModel {
         let h = self.cfg.horizon as i64;
         let obs = self.meta.obs_dim as i64;
         let inpaint = Inpaint::prefix(history, lengths, h)?;
+        if self.steps.is_some() {
+            // in the space of steps: the history and the warm plan encoded, the plan summed
+            let steps = Inpaint::prefix(&self.encode(history), lengths, h)?;
+            let warm = warm.map(|w| self.encode(w));
+            let z = self.sample_level(
+                &self.ema_unet,
+                &steps,
+                [n, h, obs],
+                returns,
+                warm.as_ref(),
+                seed,
+            )?;
+            let x = self.decode(&z);
+            let x = if self.cfg.sampler.clip_denoised {
+                x.clamp(-1.0, 1.0)
+            } else {
+                x
+            };
+            return Ok(inpaint.apply(&x));
+        }
         let (Some(k), Some((_, coarse_unet))) = (&self.cfg.coarse, &self.coarse) else {
             return self.sample_level(&self.ema_unet, &inpaint, [n, h, obs], returns, warm, seed);
         };
@@ -905,6 +1031,8 @@ impl D3dModel {
             warm_start,
             seed,
             prediction: self.cfg.prediction,
+            // steps are bounded by the data's largest, not by the states' ±1
+            clip_bound: self.steps.as_ref().map(|(_, _, max)| max),
             ..SampleOpts::new(shape)
         };
         tch::no_grad(|| match sampler.guidance {
@@ -964,6 +1092,41 @@ impl D3dModel {
         }
         Ok(m)
     }
+}
+
+/// Mean and std of s_{k+1} − s_k per dimension over consecutive normalized states of `ds`'s
+/// episodes (std at least [`MIN_STEP_STD`]).
+fn step_stats(ds: &Dataset, seq: &SequenceData, normalizer: &Normalizer) -> StepStats {
+    let d = ds.obs_dim;
+    let norm = |i: usize, j: usize| normalizer.normalize_one(j, f64::from(ds.observation(i)[j]));
+    let (mut sum, mut sq, mut n) = (vec![0.0; d], vec![0.0; d], 0usize);
+    for e in &seq.episodes {
+        for i in e.start..e.end.saturating_sub(1) {
+            for j in 0..d {
+                let step = norm(i + 1, j) - norm(i, j);
+                sum[j] += step;
+                sq[j] += step * step;
+            }
+            n += 1;
+        }
+    }
+    let n = n.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let std: Vec<f64> = sq
+        .iter()
+        .zip(&mean)
+        .map(|(q, m)| (q / n - m * m).max(0.0).sqrt().max(MIN_STEP_STD))
+        .collect();
+    let mut max = vec![0.0f64; d];
+    for e in &seq.episodes {
+        for i in e.start..e.end.saturating_sub(1) {
+            for j in 0..d {
+                let z = ((norm(i + 1, j) - norm(i, j) - mean[j]) / std[j]).abs();
+                max[j] = max[j].max(z);
+            }
+        }
+    }
+    StepStats { mean, std, max }
 }
 
 /// The states of each sequence at its own positions: x [B, H, obs], pos [B, M] int64 ->

@@ -285,7 +285,10 @@ impl BetaSchedule {
                 Prediction::X0 => out,
             };
             if cfg.clip_denoised {
-                x0 = x0.clamp(-1.0, 1.0);
+                x0 = match opts.clip_bound {
+                    Some(b) => x0.clamp_tensor(Some(-b), Some(b.shallow_clone())),
+                    None => x0.clamp(-1.0, 1.0),
+                };
             }
             x = match cfg.sampler {
                 Sampler::Ddpm => {
@@ -484,7 +487,8 @@ pub struct SamplerConfig {
     pub guidance: Guidance,
     /// Low-temperature sampling (Table II: α = 0.5 on Σ; DD's code: noise × 0.5).
     pub temperature: Temperature,
-    /// Clamp x̂_0 to [−1, 1] at every step (DD: true; data normalized to [−1, 1]).
+    /// Clamp x̂_0 to [−1, 1] at every step (DD: true; data normalized to [−1, 1]; a sequence of
+    /// state differences: to the data's largest standardized step per dimension).
     pub clip_denoised: bool,
     /// DDPM (the paper, all K steps) or DDIM.
     pub sampler: Sampler,
@@ -599,6 +603,9 @@ pub struct SampleOpts<'a> {
     pub seed: Option<i64>,
     /// What `model` returns (ε̂ by default).
     pub prediction: Prediction,
+    /// With `clip_denoised`: clamp x̂_0 to ±this (broadcast to [batch, horizon, obs]) instead of
+    /// ±1, for sequences not normalized to [−1, 1].
+    pub clip_bound: Option<&'a Tensor>,
 }
 
 impl<'a> SampleOpts<'a> {
@@ -609,6 +616,7 @@ impl<'a> SampleOpts<'a> {
             warm_start: None,
             seed: None,
             prediction: Prediction::Epsilon,
+            clip_bound: None,
         }
     }
 }

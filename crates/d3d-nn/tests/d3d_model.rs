@@ -1,6 +1,7 @@
 //! The D3D model (d3d-nn `d3d`, `d3d_train`) on problems with known answers:
 //! - a tiny model overfits one fixed smooth 3-D trajectory, and the sampler (DDPM and DDIM)
-//!   conditioned on its first state reproduces it, as an ε model and as an x_0 model;
+//!   conditioned on its first state reproduces it, as an ε model and as an x_0 model, planning
+//!   states or their differences;
 //! - the inverse dynamics recovers the actions of a linear system s' = A s + B a;
 //! - config errors, save/load, the planner's contract (history kept exactly), and a resumed
 //!   training run equal to the uninterrupted one;
@@ -13,8 +14,8 @@ use d3d_core::planning::Planner;
 use d3d_core::sequence::Normalizer;
 use d3d_core::Dataset;
 use d3d_nn::d3d::{
-    CoarseConfig, D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, Preset, SequenceBatch,
-    TrainData,
+    CoarseConfig, D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, PlanSpace, Preset,
+    SequenceBatch, StepStats, TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::denoiser::Backbone;
@@ -45,6 +46,7 @@ fn identity_meta(obs: usize, act: usize) -> ModelMeta {
         },
         return_scale: 1.0,
         step: 0,
+        differences: None,
     }
 }
 
@@ -93,9 +95,13 @@ fn linear_dataset(episodes: usize, seed: u64) -> (Dataset, [[f32; 3]; 3], [[f32;
 fn tiny_model_overfits_one_trajectory_and_the_sampler_reproduces_it() {
     let _g = setup();
     for prediction in [Prediction::Epsilon, Prediction::X0] {
-        overfit_one_trajectory(prediction, Backbone::Unet);
+        overfit_one_trajectory(prediction, Backbone::Unet, PlanSpace::States);
     }
-    overfit_one_trajectory(Prediction::X0, Backbone::Transformer);
+    overfit_one_trajectory(Prediction::X0, Backbone::Transformer, PlanSpace::States);
+    // planning steps s_{k+1} − s_k: the summed plan is the trajectory
+    for prediction in [Prediction::Epsilon, Prediction::X0] {
+        overfit_one_trajectory(prediction, Backbone::Unet, PlanSpace::Differences);
+    }
 }
 
 /// The transformer of the overfitting tests: small, no condition dropout.
@@ -109,10 +115,11 @@ fn small_transformer() -> DitConfig {
     }
 }
 
-fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone) {
+fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone, space: PlanSpace) {
     let h = 8i64;
     let mut cfg = tiny("Toy-v0");
     cfg.prediction = prediction;
+    cfg.plan_space = space;
     cfg.unet = UnetConfig {
         dim: 16,
         dim_mults: vec![1, 2],
@@ -125,7 +132,16 @@ fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone) {
     cfg.lr = 2e-3;
     cfg.ema_every = 1;
     cfg.ema_start = usize::MAX;
-    let mut model = D3dModel::new(&cfg, identity_meta(3, 1), Device::Cpu).expect("model");
+    let mut meta = identity_meta(3, 1);
+    if space == PlanSpace::Differences {
+        // about the trajectory's own steps
+        meta.differences = Some(StepStats {
+            mean: vec![0.0; 3],
+            std: vec![0.3, 0.3, 0.1],
+            max: vec![2.0; 3],
+        });
+    }
+    let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
     // s_t = (0.8 sin(0.4t), 0.8 cos(0.4t), 0.5 sin(0.2t)), t = 0..8
     let traj: Vec<f32> = (0..h)
         .flat_map(|t| {
@@ -155,7 +171,7 @@ fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone) {
     }
     assert!(
         last < 0.05,
-        "{prediction:?} {backbone:?}: diffusion loss {last}"
+        "{prediction:?} {backbone:?} {space:?}: diffusion loss {last}"
     );
     let hist = x.narrow(1, 0, cfg.history as i64);
     let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
@@ -172,11 +188,11 @@ fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone) {
             .sample_normalized(&hist.repeat([4, 1, 1]), &ones, &returns, None, Some(1))
             .expect("sample");
         let err = (got - x.repeat([4, 1, 1])).abs().max().double_value(&[]);
-        eprintln!("{prediction:?} {backbone:?} {sampler:?}: max error {err:.4}");
+        eprintln!("{prediction:?} {backbone:?} {space:?} {sampler:?}: max error {err:.4}");
         // tolerance: 0.1 on a trajectory of amplitude 0.8 (DDPM keeps α-scaled noise)
         assert!(
             err < 0.1,
-            "{prediction:?} {backbone:?} {sampler:?}: max error {err}"
+            "{prediction:?} {backbone:?} {space:?} {sampler:?}: max error {err}"
         );
     }
 }
@@ -361,6 +377,97 @@ fn planner_keeps_the_history_and_save_load_round_trips() {
         .err()
         .expect("corrupt");
     assert!(e.to_string().contains("model.safetensors"), "{e}");
+}
+
+/// `plan_space = "differences"`: the step statistics are those of the data's consecutive
+/// normalized states, encode and decode are inverses, the planner's plans keep the history
+/// and come back from a saved run, and the bad combinations are refused.
+#[test]
+fn differences_plan_space_fits_round_trips_and_validates() {
+    let _g = setup();
+    let (ds, _, _) = linear_dataset(6, 4);
+    let mut cfg = tiny("Toy-v0");
+    cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+    cfg.plan_space = PlanSpace::Differences;
+    cfg.train_steps = 10;
+    let meta = D3dModel::fit_meta(&ds, &cfg);
+    let st = meta.differences.clone().expect("step statistics");
+    // by hand: the steps within the 6 episodes of 50, none across an episode's end
+    let norm = |i: usize, j: usize| {
+        meta.normalizer
+            .normalize_one(j, f64::from(ds.observation(i)[j]))
+    };
+    for j in 0..3 {
+        let steps: Vec<f64> = (0..ds.len())
+            .filter(|i| i % 50 != 49)
+            .map(|i| norm(i + 1, j) - norm(i, j))
+            .collect();
+        let n = steps.len() as f64;
+        let mean = steps.iter().sum::<f64>() / n;
+        let var = steps.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        assert!((st.mean[j] - mean).abs() < 1e-9, "dim {j} mean");
+        assert!((st.std[j] - var.sqrt()).abs() < 1e-9, "dim {j} std");
+        let max = steps
+            .iter()
+            .map(|x| ((x - mean) / var.sqrt()).abs())
+            .fold(0.0, f64::max);
+        assert!((st.max[j] - max).abs() < 1e-6, "dim {j} bound");
+    }
+    let model = D3dModel::new(&cfg, meta.clone(), Device::Cpu).expect("model");
+    let x = Tensor::randn([2, 8, 3], (Kind::Float, Device::Cpu)) * 0.5;
+    let back = model.decode(&model.encode(&x));
+    assert!((back - &x).abs().max().double_value(&[]) < 1e-5);
+    let z = model.encode(&x);
+    let std = Tensor::from_slice(&st.std.iter().map(|v| *v as f32).collect::<Vec<_>>());
+    let mean = Tensor::from_slice(&st.mean.iter().map(|v| *v as f32).collect::<Vec<_>>());
+    let want = (x.select(1, 3) - x.select(1, 2) - mean) / std;
+    assert!((z.select(1, 3) - want).abs().max().double_value(&[]) < 1e-5);
+    assert!(
+        (z.select(1, 0) - x.select(1, 0))
+            .abs()
+            .max()
+            .double_value(&[])
+            < 1e-7
+    );
+
+    // a model without its statistics, and a two-level one, are refused with the key named
+    let mut bare = meta.clone();
+    bare.differences = None;
+    let e = D3dModel::new(&cfg, bare, Device::Cpu)
+        .err()
+        .expect("no statistics");
+    assert!(e.to_string().contains("differences"), "{e}");
+    let mut two = cfg.clone();
+    two.horizon = 8;
+    two.history = 2;
+    two.coarse = Some(CoarseConfig {
+        stride: 4,
+        tokens: 4,
+        backbone: Backbone::Unet,
+        unet: cfg.unet.clone(),
+        transformer: None,
+    });
+    let e = two.validate().expect_err("differences with a coarse level");
+    assert!(e.to_string().contains("plan_space"), "{e}");
+
+    // trained, saved, loaded: the statistics come back and plans keep the history exactly
+    let dir = tempfile::tempdir().expect("tmp");
+    train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {}).expect("train");
+    let text = std::fs::read_to_string(dir.path().join("config.toml")).expect("config");
+    assert!(text.contains("plan_space = \"differences\""), "{text}");
+    let loaded = D3dModel::load(dir.path(), Device::Cpu, false).expect("load");
+    assert_eq!(loaded.meta.differences, Some(st));
+    let mut p = DiffusionPlanner::new(loaded);
+    let hist = vec![
+        vec![vec![0.1, 0.2, 0.3]],
+        vec![vec![0.0, -0.5, 0.2], vec![0.3, 0.1, -0.2]],
+    ];
+    let plans = p.plan(&hist).expect("plan");
+    for (pl, hs) in plans.iter().zip(&hist) {
+        assert_eq!(pl.len(), cfg.horizon);
+        assert_eq!(&pl[..hs.len()], &hs[..]);
+        assert!(pl.iter().flatten().all(|x| x.is_finite()));
+    }
 }
 
 #[test]

@@ -25,6 +25,7 @@ fn meta(obs: usize) -> ModelMeta {
         },
         return_scale: 1.0,
         step: 0,
+        differences: None,
     }
 }
 
