@@ -1095,37 +1095,50 @@ impl D3dModel {
 }
 
 /// Mean and std of s_{k+1} − s_k per dimension over consecutive normalized states of `ds`'s
-/// episodes (std at least [`MIN_STEP_STD`]).
+/// episodes (std at least [`MIN_STEP_STD`]), and the largest standardized step. One pass, each
+/// state normalized once; the largest |step − mean| is at the smallest or the largest step.
 fn step_stats(ds: &Dataset, seq: &SequenceData, normalizer: &Normalizer) -> StepStats {
     let d = ds.obs_dim;
-    let norm = |i: usize, j: usize| normalizer.normalize_one(j, f64::from(ds.observation(i)[j]));
+    let row = |i: usize| -> Vec<f64> {
+        (0..d)
+            .map(|j| normalizer.normalize_one(j, f64::from(ds.observation(i)[j])))
+            .collect()
+    };
     let (mut sum, mut sq, mut n) = (vec![0.0; d], vec![0.0; d], 0usize);
-    for e in &seq.episodes {
-        for i in e.start..e.end.saturating_sub(1) {
+    let (mut lo, mut hi) = (vec![f64::INFINITY; d], vec![f64::NEG_INFINITY; d]);
+    for e in seq.episodes.iter().filter(|e| e.end >= e.start + 2) {
+        let mut prev = row(e.start);
+        for i in e.start + 1..e.end {
+            let cur = row(i);
             for j in 0..d {
-                let step = norm(i + 1, j) - norm(i, j);
+                let step = cur[j] - prev[j];
                 sum[j] += step;
                 sq[j] += step * step;
+                lo[j] = lo[j].min(step);
+                hi[j] = hi[j].max(step);
             }
             n += 1;
+            prev = cur;
         }
     }
-    let n = n.max(1) as f64;
-    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let count = n.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / count).collect();
     let std: Vec<f64> = sq
         .iter()
         .zip(&mean)
-        .map(|(q, m)| (q / n - m * m).max(0.0).sqrt().max(MIN_STEP_STD))
+        .map(|(q, m)| (q / count - m * m).max(0.0).sqrt().max(MIN_STEP_STD))
         .collect();
-    let mut max = vec![0.0f64; d];
-    for e in &seq.episodes {
-        for i in e.start..e.end.saturating_sub(1) {
-            for j in 0..d {
-                let z = ((norm(i + 1, j) - norm(i, j) - mean[j]) / std[j]).abs();
-                max[j] = max[j].max(z);
+    let max = (0..d)
+        .map(|j| {
+            if n == 0 {
+                0.0
+            } else {
+                ((hi[j] - mean[j]) / std[j])
+                    .abs()
+                    .max(((lo[j] - mean[j]) / std[j]).abs())
             }
-        }
-    }
+        })
+        .collect();
     StepStats { mean, std, max }
 }
 
