@@ -146,6 +146,80 @@ impl UnetConfig {
     }
 }
 
+/// How the U-Net runs its convolutions: `Rows` when no gradient is recorded (sampling).
+///
+/// `Rows` runs the batch as the height of one 2-d image with a kernel of height 1: libtorch
+/// then takes its native im2col + GEMM path for small inputs instead of oneDNN, whose per-call
+/// setup dominates the tiny convolutions of a decision (a `cpu`-preset decision is about 2×
+/// faster). The two agree up to float rounding; training keeps `conv1d` itself, so its numbers
+/// do not move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ConvPath {
+    Conv1d,
+    Rows,
+}
+
+impl ConvPath {
+    /// The path for a forward pass whose embedding is `emb`: it comes out of Linear layers, so it
+    /// records a gradient exactly when the pass trains (a view of a weight would not do: libtorch
+    /// keeps `requires_grad` on views made under no-grad mode).
+    fn of(emb: &Tensor) -> Self {
+        if emb.requires_grad() {
+            ConvPath::Conv1d
+        } else {
+            ConvPath::Rows
+        }
+    }
+}
+
+/// `x.conv1d` with `c`'s weights, x: [batch, c_in, horizon] -> [batch, c_out, horizon'].
+fn conv1d(x: &Tensor, c: &nn::Conv1D, stride: i64, padding: i64, path: ConvPath) -> Tensor {
+    match path {
+        ConvPath::Conv1d => x.conv1d(&c.ws, c.bs.as_ref(), [stride], [padding], [1], 1),
+        ConvPath::Rows => x
+            .permute([1, 0, 2])
+            .unsqueeze(0)
+            .conv2d(
+                &c.ws.unsqueeze(2),
+                c.bs.as_ref(),
+                [1, stride],
+                [0, padding],
+                [1, 1],
+                1,
+            )
+            .squeeze_dim(0)
+            .permute([1, 0, 2]),
+    }
+}
+
+/// `x.conv_transpose1d` with `c`'s weights, as [`conv1d`].
+fn conv_transpose1d(
+    x: &Tensor,
+    c: &nn::ConvTranspose1D,
+    stride: i64,
+    padding: i64,
+    path: ConvPath,
+) -> Tensor {
+    let (b, w) = (c.bs.as_ref(), &c.ws);
+    match path {
+        ConvPath::Conv1d => x.conv_transpose1d(w, b, [stride], [padding], [0], 1, [1]),
+        ConvPath::Rows => x
+            .permute([1, 0, 2])
+            .unsqueeze(0)
+            .conv_transpose2d(
+                &w.unsqueeze(2),
+                b,
+                [1, stride],
+                [0, padding],
+                [0, 0],
+                1,
+                [1, 1],
+            )
+            .squeeze_dim(0)
+            .permute([1, 0, 2]),
+    }
+}
+
 /// Conv1d → GroupNorm(8) → Mish (DD `helpers.Conv1dBlock`); parameters `conv`, `norm`.
 #[derive(Debug)]
 struct Conv1dBlock {
@@ -170,8 +244,11 @@ impl Conv1dBlock {
     }
 
     /// x: [batch, c_in, horizon] -> [batch, c_out, horizon]
-    fn forward(&self, x: &Tensor) -> Tensor {
-        self.norm.forward(&self.conv.forward(x)).mish()
+    fn forward(&self, x: &Tensor, path: ConvPath) -> Tensor {
+        let k = self.conv.ws.size()[2];
+        self.norm
+            .forward(&conv1d(x, &self.conv, 1, k / 2, path))
+            .mish()
     }
 }
 
@@ -198,11 +275,13 @@ impl ResidualTemporalBlock {
     }
 
     /// x: [batch, c_in, horizon], emb: [batch, embed_dim] -> [batch, c_out, horizon]
-    fn forward(&self, x: &Tensor, emb: &Tensor) -> Tensor {
+    fn forward(&self, x: &Tensor, emb: &Tensor, path: ConvPath) -> Tensor {
         let t = self.time_fc.forward(&emb.mish()).unsqueeze(-1);
-        let out = self.block1.forward(&(self.block0.forward(x) + t));
+        let out = self
+            .block1
+            .forward(&(self.block0.forward(x, path) + t), path);
         match &self.residual_conv {
-            Some(c) => out + c.forward(x),
+            Some(c) => out + conv1d(x, c, 1, 0, path),
             None => out + x,
         }
     }
@@ -219,10 +298,10 @@ enum Resample {
 }
 
 impl Resample {
-    fn forward(&self, x: &Tensor) -> Tensor {
+    fn forward(&self, x: &Tensor, path: ConvPath) -> Tensor {
         match self {
-            Resample::Down(c) => c.forward(x),
-            Resample::Up(c) => c.forward(x),
+            Resample::Down(c) => conv1d(x, c, 2, 1, path),
+            Resample::Up(c) => conv_transpose1d(x, c, 2, 1, path),
             Resample::Identity => x.shallow_clone(),
         }
     }
@@ -421,27 +500,33 @@ impl TemporalUnet {
         keep: &Tensor,
     ) -> Tensor {
         let emb = self.embedding(t, returns, keep);
+        let path = ConvPath::of(&emb);
         let mut h = x.transpose(1, 2);
         let mut skips = Vec::with_capacity(self.downs.len());
         for level in &self.downs {
-            h = level.res1.forward(&h, &emb);
-            h = level.res2.forward(&h, &emb);
+            h = level.res1.forward(&h, &emb, path);
+            h = level.res2.forward(&h, &emb, path);
             skips.push(h.shallow_clone());
-            h = level.resample.forward(&h);
+            h = level.resample.forward(&h, path);
         }
-        h = self.mid1.forward(&h, &emb);
-        h = self.mid2.forward(&h, &emb);
+        h = self.mid1.forward(&h, &emb, path);
+        h = self.mid2.forward(&h, &emb, path);
         for level in &self.ups {
             if let Some(skip) = skips.pop() {
                 h = Tensor::cat(&[&h, &skip], 1);
             }
-            h = level.res1.forward(&h, &emb);
-            h = level.res2.forward(&h, &emb);
-            h = level.resample.forward(&h);
+            h = level.res1.forward(&h, &emb, path);
+            h = level.res2.forward(&h, &emb, path);
+            h = level.resample.forward(&h, path);
         }
-        self.final_out
-            .forward(&self.final_block.forward(&h))
-            .transpose(1, 2)
+        conv1d(
+            &self.final_block.forward(&h, path),
+            &self.final_out,
+            1,
+            0,
+            path,
+        )
+        .transpose(1, 2)
     }
 
     /// The noise model the sampler calls for classifier-free guidance with the returns
@@ -482,4 +567,55 @@ pub fn sinusoidal(t: &Tensor, dim: i64) -> Tensor {
     let freqs = (Tensor::arange(half, (Kind::Float, t.device())) * scale).exp();
     let arg = t.to_kind(Kind::Float).unsqueeze(1) * freqs.unsqueeze(0);
     Tensor::cat(&[arg.sin(), arg.cos()], -1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::VarStore, Device, Kind};
+
+    #[test]
+    fn sampling_takes_the_rows_path_and_it_equals_conv1d() {
+        let vs = VarStore::new(Device::Cpu);
+        let fc = crate::init::linear(vs.root() / "fc", 4, 8);
+        let e = Tensor::randn([2, 4], (Kind::Float, Device::Cpu));
+        assert_eq!(ConvPath::of(&fc.forward(&e)), ConvPath::Conv1d);
+        let sampling = tch::no_grad(|| ConvPath::of(&fc.forward(&e)));
+        assert_eq!(sampling, ConvPath::Rows);
+        let cfg = |stride, padding| nn::ConvConfig {
+            stride,
+            padding,
+            ..Default::default()
+        };
+        let transposed = nn::ConvTransposeConfig {
+            stride: 2,
+            padding: 1,
+            ..Default::default()
+        };
+        let up = crate::init::conv_transpose1d(vs.root() / "up", 8, 8, 4, transposed);
+        tch::no_grad(|| {
+            for (k, stride, padding) in [(5, 1, 2), (1, 1, 0), (3, 2, 1)] {
+                let c = crate::init::conv1d(
+                    vs.root() / format!("c{k}"),
+                    8,
+                    16,
+                    k,
+                    cfg(stride, padding),
+                );
+                for b in [1, 2, 20, 64] {
+                    let x = Tensor::randn([b, 8, 16], (Kind::Float, Device::Cpu));
+                    let a = conv1d(&x, &c, stride, padding, ConvPath::Conv1d);
+                    let r = conv1d(&x, &c, stride, padding, ConvPath::Rows);
+                    assert_eq!(a.size(), r.size());
+                    let d = (a - r).abs().max().double_value(&[]);
+                    assert!(d < 1e-5, "kernel {k} stride {stride} batch {b}: {d}");
+                    let a = conv_transpose1d(&x, &up, 2, 1, ConvPath::Conv1d);
+                    let r = conv_transpose1d(&x, &up, 2, 1, ConvPath::Rows);
+                    assert_eq!(a.size(), vec![b, 8, 32]);
+                    let d = (a - r).abs().max().double_value(&[]);
+                    assert!(d < 1e-5, "transposed, batch {b}: {d}");
+                }
+            }
+        });
+    }
 }

@@ -245,6 +245,32 @@ fn parameter_count_matches_pytorch_reference() {
 }
 
 #[test]
+fn sampling_and_training_convolutions_agree() {
+    // sampling (no autograd) runs the batch as the rows of one 2-d image; at every batch size,
+    // below and above libtorch's switch to oneDNN, it must equal the training path's conv1d
+    let _rng = setup();
+    tch::manual_seed(3);
+    for (h, obs, mults) in [(32i64, 17i64, &[1i64, 2][..]), (40, 45, &[1, 2, 4][..])] {
+        let vs = VarStore::new(Device::Cpu);
+        let net = TemporalUnet::new(&vs.root(), obs, &small(32, mults)).expect("valid config");
+        for b in [1i64, 2, 7, 20, 64] {
+            let x = Tensor::randn([b, h, obs], (Kind::Float, Device::Cpu));
+            let t = Tensor::randint(100, [b], (Kind::Int64, Device::Cpu));
+            let r = Tensor::rand([b, 1], (Kind::Float, Device::Cpu));
+            let train = net.forward(&x, &t, Some(&r), false, false);
+            assert!(train.requires_grad());
+            let sample = tch::no_grad(|| net.forward(&x, &t, Some(&r), false, false));
+            let d = max_abs(&train.detach(), &sample);
+            let scale = sample.abs().max().double_value(&[]);
+            assert!(
+                d < 1e-5 * scale.max(1.0),
+                "H {h} obs {obs} batch {b}: {d} (max |y| {scale})"
+            );
+        }
+    }
+}
+
+#[test]
 fn forward_matches_pytorch_reference() {
     let _rng = setup();
     tch::manual_seed(7);
@@ -303,6 +329,12 @@ fn forward_matches_pytorch_reference() {
                 net.forward(&x, &t, Some(&r), true, false),
             )
         });
+        // with autograd the U-Net runs libtorch's conv1d, without it its batch-as-rows path:
+        // both must be DD's
+        let cond_grad = net.forward(&x, &t, Some(&r), false, false);
+        assert!(cond_grad.requires_grad(), "the autograd path");
+        let d_grad = max_abs(&cond_grad.detach(), &got["cond"]);
+        assert!(d_grad < 1e-4, "with autograd: {d_grad}");
         let d_cond = max_abs(&cond, &got["cond"]);
         let d_uncond = max_abs(&uncond, &got["uncond"]);
         let scale = got["cond"].abs().max().double_value(&[]);
