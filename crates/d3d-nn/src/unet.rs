@@ -172,23 +172,22 @@ impl ConvPath {
     }
 }
 
+/// `conv` applied to x: [batch, c, horizon] laid out as one 2-d image [1, c, batch, horizon],
+/// its result laid back out as [batch, c_out, horizon'].
+fn as_rows(x: &Tensor, conv: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
+    conv(&x.permute([1, 0, 2]).unsqueeze(0))
+        .squeeze_dim(0)
+        .permute([1, 0, 2])
+}
+
 /// `x.conv1d` with `c`'s weights, x: [batch, c_in, horizon] -> [batch, c_out, horizon'].
 fn conv1d(x: &Tensor, c: &nn::Conv1D, stride: i64, padding: i64, path: ConvPath) -> Tensor {
+    let (w, b) = (&c.ws, c.bs.as_ref());
     match path {
-        ConvPath::Conv1d => x.conv1d(&c.ws, c.bs.as_ref(), [stride], [padding], [1], 1),
-        ConvPath::Rows => x
-            .permute([1, 0, 2])
-            .unsqueeze(0)
-            .conv2d(
-                &c.ws.unsqueeze(2),
-                c.bs.as_ref(),
-                [1, stride],
-                [0, padding],
-                [1, 1],
-                1,
-            )
-            .squeeze_dim(0)
-            .permute([1, 0, 2]),
+        ConvPath::Conv1d => x.conv1d(w, b, [stride], [padding], [1], 1),
+        ConvPath::Rows => as_rows(x, |x| {
+            x.conv2d(&w.unsqueeze(2), b, [1, stride], [0, padding], [1, 1], 1)
+        }),
     }
 }
 
@@ -200,13 +199,11 @@ fn conv_transpose1d(
     padding: i64,
     path: ConvPath,
 ) -> Tensor {
-    let (b, w) = (c.bs.as_ref(), &c.ws);
+    let (w, b) = (&c.ws, c.bs.as_ref());
     match path {
         ConvPath::Conv1d => x.conv_transpose1d(w, b, [stride], [padding], [0], 1, [1]),
-        ConvPath::Rows => x
-            .permute([1, 0, 2])
-            .unsqueeze(0)
-            .conv_transpose2d(
+        ConvPath::Rows => as_rows(x, |x| {
+            x.conv_transpose2d(
                 &w.unsqueeze(2),
                 b,
                 [1, stride],
@@ -215,8 +212,7 @@ fn conv_transpose1d(
                 1,
                 [1, 1],
             )
-            .squeeze_dim(0)
-            .permute([1, 0, 2]),
+        }),
     }
 }
 
@@ -224,6 +220,8 @@ fn conv_transpose1d(
 #[derive(Debug)]
 struct Conv1dBlock {
     conv: nn::Conv1D,
+    /// kernel / 2: the horizon is kept
+    padding: i64,
     norm: nn::GroupNorm,
 }
 
@@ -240,14 +238,17 @@ impl Conv1dBlock {
             },
         );
         let norm = nn::group_norm(&p / "norm", GROUP_NORM_GROUPS, c_out, Default::default());
-        Self { conv, norm }
+        Self {
+            conv,
+            padding: kernel / 2,
+            norm,
+        }
     }
 
     /// x: [batch, c_in, horizon] -> [batch, c_out, horizon]
     fn forward(&self, x: &Tensor, path: ConvPath) -> Tensor {
-        let k = self.conv.ws.size()[2];
         self.norm
-            .forward(&conv1d(x, &self.conv, 1, k / 2, path))
+            .forward(&conv1d(x, &self.conv, 1, self.padding, path))
             .mish()
     }
 }
@@ -609,12 +610,15 @@ mod tests {
                     assert_eq!(a.size(), r.size());
                     let d = (a - r).abs().max().double_value(&[]);
                     assert!(d < 1e-5, "kernel {k} stride {stride} batch {b}: {d}");
-                    let a = conv_transpose1d(&x, &up, 2, 1, ConvPath::Conv1d);
-                    let r = conv_transpose1d(&x, &up, 2, 1, ConvPath::Rows);
-                    assert_eq!(a.size(), vec![b, 8, 32]);
-                    let d = (a - r).abs().max().double_value(&[]);
-                    assert!(d < 1e-5, "transposed, batch {b}: {d}");
                 }
+            }
+            for b in [1, 2, 20, 64] {
+                let x = Tensor::randn([b, 8, 16], (Kind::Float, Device::Cpu));
+                let a = conv_transpose1d(&x, &up, 2, 1, ConvPath::Conv1d);
+                let r = conv_transpose1d(&x, &up, 2, 1, ConvPath::Rows);
+                assert_eq!(a.size(), vec![b, 8, 32]);
+                let d = (a - r).abs().max().double_value(&[]);
+                assert!(d < 1e-5, "transposed, batch {b}: {d}");
             }
         });
     }
