@@ -31,6 +31,8 @@ pub struct LoadOptions {
     pub sampler: Option<Sampler>,
     /// D3D: the warm start, `Some(None)` for off (None: the run's).
     pub warm_start: Option<Option<WarmStartConfig>>,
+    /// D3D: inpaint at most this many states, in 1..=C (None: the run's C).
+    pub history: Option<usize>,
 }
 
 impl Default for LoadOptions {
@@ -40,6 +42,7 @@ impl Default for LoadOptions {
             target_return: None,
             sampler: None,
             warm_start: None,
+            history: None,
         }
     }
 }
@@ -48,8 +51,11 @@ impl LoadOptions {
     /// Refuses D3D's sampling options for an algorithm that has none (`why` says which).
     pub fn no_planner_options(&self, why: impl std::fmt::Display) -> Result<()> {
         crate::ensure!(
-            self.target_return.is_none() && self.sampler.is_none() && self.warm_start.is_none(),
-            "--target-return/--sampler/--warm-start: D3D's; {why}"
+            self.target_return.is_none()
+                && self.sampler.is_none()
+                && self.warm_start.is_none()
+                && self.history.is_none(),
+            "--target-return/--sampler/--warm-start/--history: D3D's; {why}"
         );
         Ok(())
     }

@@ -155,6 +155,10 @@ pub struct EvalArgs {
     /// STEPS (DDPM: K0 + 1) steps; `off` plans from noise (the run's config by default).
     #[arg(long, value_parser = parse_warm_start)]
     warm_start: Option<WarmStartArg>,
+    /// D3D with --run: inpaint at most N states (the current one and N − 1 before it), N in
+    /// 1..=C; training saw every length up to C (the run's config's `history` by default).
+    #[arg(long, value_name = "N")]
+    history: Option<usize>,
     /// libtorch intra-op threads.
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -245,6 +249,7 @@ fn load(args: &EvalArgs, device: tch::Device) -> Result<LoadedAgent> {
         target_return: args.target_return,
         sampler: args.sampler.clone(),
         warm_start: args.warm_start.map(|WarmStartArg(w)| w),
+        history: args.history,
     };
     if let Some(dir) = &args.run {
         return Ok(d3d_algos::registry::load_run(dir, &opts)?);

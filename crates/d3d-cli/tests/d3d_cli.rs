@@ -169,7 +169,7 @@ fn collect_train_resume_eval() {
         "horizon shorter than the history",
     );
 
-    // warm-started DDIM from the CLI, labelled for the figure
+    // warm-started DDIM from the CLI with one inpainted state, labelled for the figure
     ok(&d3d(&[
         "eval",
         "--run",
@@ -184,6 +184,8 @@ fn collect_train_resume_eval() {
         "ddim:3",
         "--warm-start",
         "4:2",
+        "--history",
+        "1",
         "--label",
         "D3D-warm",
         "--dataset",
@@ -194,6 +196,7 @@ fn collect_train_resume_eval() {
     let v = read_json(&json);
     assert_eq!(v["sampler"], "ddim:3");
     assert_eq!(v["warm_start"]["k0"], 4);
+    assert_eq!(v["history"], 1);
     assert_eq!(v["label"], "D3D-warm");
     assert_eq!(v["dataset"], "random");
     let base = [
@@ -212,6 +215,7 @@ fn collect_train_resume_eval() {
     };
     fails(&with(&["--sampler", "ddim"]), "--sampler");
     fails(&with(&["--warm-start", "4"]), "--warm-start");
+    fails(&with(&["--history", "0"]), "--history");
     // tiny preset: K = 10
     fails(&with(&["--warm-start", "10:2"]), "warm start k0 = 10");
 

@@ -125,6 +125,10 @@ fn train_resume_eval_dt_and_defog() {
             &d3d(&["eval", "--run", s(&run), "--target-return", "0.5"]),
             "--target-return",
         );
+        fails(
+            &d3d(&["eval", "--run", s(&run), "--history", "1"]),
+            "--history",
+        );
     }
     // a DT config given to --algo defog
     let cfg = dir.path().join("dt").join("config.toml");

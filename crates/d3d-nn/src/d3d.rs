@@ -97,6 +97,13 @@ pub struct D3dConfig {
     /// dataset pairs; a config without the key is 0).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub inverse_noise: f64,
+    /// Std of Gaussian noise added to the (normalized) inpainted history states before the
+    /// current one, in training only; the current state and the planned states stay clean, so
+    /// the planner learns to plan the data's continuation from a history slightly off the
+    /// data's path, as the closed loop makes it (DD: 0; a config without the key is 0;
+    /// `plan_space = "states"` only).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub history_noise: f64,
     /// Clip the global gradient norm to this (None: no clipping, as DD's trainer).
     pub grad_clip: Option<f64>,
     /// EMA decay of the evaluation copy (DD: 0.995).
@@ -239,6 +246,7 @@ impl Preset {
             start_share: 0.0,
             next_state_weight: 1.0,
             inverse_noise: 0.0,
+            history_noise: 0.0,
             grad_clip: None,
             ema_decay: 0.995,
             ema_every: 10,
@@ -371,6 +379,18 @@ impl D3dConfig {
                 "next_state_weight {} must be a positive number",
                 self.next_state_weight
             ));
+        }
+        if !(self.history_noise.is_finite() && self.history_noise >= 0.0) {
+            return bad(format!(
+                "history_noise {} must be a number ≥ 0",
+                self.history_noise
+            ));
+        }
+        if self.history_noise > 0.0 && self.plan_space != PlanSpace::States {
+            return bad(
+                "history_noise needs plan_space = \"states\" (the noise is on states, not steps)"
+                    .into(),
+            );
         }
         if !(self.inverse_noise.is_finite() && self.inverse_noise >= 0.0) {
             return bad(format!(
@@ -833,8 +853,14 @@ impl D3dModel {
         let h = self.cfg.horizon as i64;
         let bsz = b.states.size()[0];
         let x0 = self.encode(&b.states);
-        let inpaint = Inpaint::prefix(&x0.narrow(1, 0, c), &b.history, h)?
-            .with_next_weight(self.cfg.next_state_weight);
+        let history = x0.narrow(1, 0, c);
+        let history = if self.cfg.history_noise > 0.0 {
+            noised_history(&history, &b.history, self.cfg.history_noise)
+        } else {
+            history
+        };
+        let inpaint =
+            Inpaint::prefix(&history, &b.history, h)?.with_next_weight(self.cfg.next_state_weight);
         let inpaint = match &self.cfg.coarse {
             // the fine plan's end point: the state `stride` steps after the current one
             Some(k) => {
@@ -1142,6 +1168,18 @@ fn step_stats(ds: &Dataset, seq: &SequenceData, normalizer: &Normalizer) -> Step
     StepStats { mean, std, max }
 }
 
+/// `history` [B, C, obs] with N(0, σ²) noise on each row's states before its current one (the
+/// positions below `lengths` − 1); the current state and the padding unchanged.
+pub fn noised_history(history: &Tensor, lengths: &Tensor, sigma: f64) -> Tensor {
+    let c = history.size()[1];
+    let pos = Tensor::arange(c, (Kind::Int64, history.device())).unsqueeze(0);
+    let before = pos
+        .lt_tensor(&(lengths - 1).unsqueeze(1))
+        .unsqueeze(-1)
+        .to_kind(history.kind());
+    history + history.randn_like() * before * sigma
+}
+
 /// The states of each sequence at its own positions: x [B, H, obs], pos [B, M] int64 ->
 /// [B, M, obs] with row b, m = x[b, pos[b, m]].
 fn states_at(x: &Tensor, pos: &Tensor) -> Tensor {
@@ -1167,6 +1205,8 @@ pub struct DiffusionPlanner {
     pub target_return: f64,
     /// Clamp actions to these bounds (the env's), when set.
     pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    /// States inpainted at most (1..=C; the config's C unless [`Self::with_history`] set it).
+    history: usize,
 }
 
 fn planner_err(e: impl std::fmt::Display) -> EnvError {
@@ -1177,11 +1217,27 @@ impl DiffusionPlanner {
     /// A planner on `model` with its config's target return.
     pub fn new(model: D3dModel) -> Self {
         let target_return = model.cfg.target_return;
+        let history = model.cfg.history;
         Self {
             model,
             target_return,
             action_bounds: None,
+            history,
         }
+    }
+
+    /// Inpaints at most `c` states (the current one and c − 1 before it) instead of the
+    /// config's C. Training draws each window's history length from 1..=C, so any c in that
+    /// range is one the model has seen (errors outside it).
+    pub fn with_history(mut self, c: usize) -> Result<Self, NnError> {
+        let max = self.model.cfg.history;
+        if !(1..=max).contains(&c) {
+            return Err(NnError::Invalid(format!(
+                "history {c} must lie in 1..={max} (the run's C: training saw lengths 1..={max})"
+            )));
+        }
+        self.history = c;
+        Ok(self)
     }
 
     /// Overrides the target return (errors outside [0, 1.5]).
@@ -1224,7 +1280,7 @@ impl Planner for DiffusionPlanner {
     }
 
     fn history(&self) -> usize {
-        self.model.cfg.history
+        self.history
     }
 
     fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
@@ -1239,12 +1295,14 @@ impl Planner for DiffusionPlanner {
         warm: &[Option<Vec<Vec<f64>>>],
     ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
         let (h, c, d) = (self.horizon(), self.history(), self.model.meta.obs_dim);
+        // the model's history tensor has C rows; a shorter history cap only shortens lengths
+        let rows_c = self.model.cfg.history;
         let n = hist.len();
         if n == 0 {
             return Ok(Vec::new());
         }
         let pad = vec![0.0; d];
-        let mut rows: Vec<&Vec<f64>> = Vec::with_capacity(n * c);
+        let mut rows: Vec<&Vec<f64>> = Vec::with_capacity(n * rows_c);
         let mut lengths = Vec::with_capacity(n);
         for hs in hist {
             if hs.is_empty() || hs.len() > c {
@@ -1254,13 +1312,13 @@ impl Planner for DiffusionPlanner {
                 )));
             }
             rows.extend(hs.iter());
-            rows.extend(std::iter::repeat_n(&pad, c - hs.len()));
+            rows.extend(std::iter::repeat_n(&pad, rows_c - hs.len()));
             lengths.push(hs.len() as i64);
         }
         let dev = self.model.device();
         let history = self
             .normalized(&rows)?
-            .reshape([n as i64, c as i64, d as i64]);
+            .reshape([n as i64, rows_c as i64, d as i64]);
         let lengths = Tensor::from_slice(&lengths).to_device(dev);
         let returns = Tensor::full([n as i64, 1], self.target_return, (Kind::Float, dev));
         let warm = match self.model.cfg.sampler.warm_start {

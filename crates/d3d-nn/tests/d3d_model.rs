@@ -14,8 +14,8 @@ use d3d_core::planning::Planner;
 use d3d_core::sequence::Normalizer;
 use d3d_core::Dataset;
 use d3d_nn::d3d::{
-    CoarseConfig, D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, PlanSpace, Preset,
-    SequenceBatch, StepStats, TrainData,
+    noised_history, CoarseConfig, D3dConfig, D3dModel, DiffusionPlanner, ModelMeta, PlanSpace,
+    Preset, SequenceBatch, StepStats, TrainData,
 };
 use d3d_nn::d3d_train::train_d3d;
 use d3d_nn::denoiser::Backbone;
@@ -370,6 +370,29 @@ fn planner_keeps_the_history_and_save_load_round_trips() {
     assert!(p.plan(&[vec![vec![0.0; 3]; 3]]).is_err(), "longer than C");
     let acts = p.inverse(&[(vec![0.0; 3], vec![0.1; 3])]).expect("inverse");
     assert_eq!(acts[0].len(), 2);
+
+    // a history cap: the same plan for a history within it, longer ones refused, the cap
+    // bounded by the run's C
+    let capped = |c: usize| {
+        let m = D3dModel::load(dir.path(), Device::Cpu, false).expect("load");
+        DiffusionPlanner::new(m).with_history(c)
+    };
+    let mut one = capped(1).expect("cap 1");
+    assert_eq!((one.history(), p.history()), (1, cfg.history));
+    let single = vec![vec![vec![0.1, 0.2, 0.3]]];
+    tch::manual_seed(5);
+    let a = p.plan(&single).expect("plan");
+    tch::manual_seed(5);
+    let b = one.plan(&single).expect("plan capped");
+    assert_eq!(a, b);
+    assert!(
+        one.plan(&hist[1..]).is_err(),
+        "two states past a cap of one"
+    );
+    for bad in [0, cfg.history + 1] {
+        let e = capped(bad).err().expect("out of range").to_string();
+        assert!(e.contains("history"), "{e}");
+    }
 
     // a corrupt checkpoint is an error naming the file
     std::fs::write(dir.path().join("model.safetensors"), b"not a checkpoint").expect("write");
@@ -831,6 +854,75 @@ fn two_level_planner_resumes_and_validates() {
         &|c| c.coarse.as_mut().expect("coarse").stride = 1,
         "coarse.stride",
     );
+}
+
+/// `history_noise`: noise lands on the inpainted states before each window's current one and
+/// nowhere else, at the std asked for; a training step with it differs from one without; a
+/// negative value, or one with a plan of differences, is refused; the key is left out at 0.
+#[test]
+fn history_noise_noises_only_the_states_before_the_current_one() {
+    let _g = setup();
+    tch::manual_seed(1);
+    let (b, c, obs) = (4000i64, 4i64, 3i64);
+    let hist = Tensor::randn([b, c, obs], (Kind::Float, Device::Cpu));
+    let lengths = Tensor::from_slice(&[1i64, 2, 3, 4]).repeat([b / 4]);
+    let noised = noised_history(&hist, &lengths, 0.3);
+    let diff = noised - &hist;
+    let mut moved = Vec::new();
+    for row in 0..4 {
+        let len = row + 1;
+        for j in 0..c {
+            // rows row, row + 4, ...: one history length
+            let d = diff
+                .narrow(0, row, b - row)
+                .slice(0, 0, None, 4)
+                .select(1, j);
+            let max = d.abs().max().double_value(&[]);
+            if j < len - 1 {
+                let std = d.std(true).double_value(&[]);
+                assert!(
+                    (std - 0.3).abs() < 0.02,
+                    "length {len}, position {j}: std {std}"
+                );
+                moved.push((len, j));
+            } else {
+                assert_eq!(max, 0.0, "length {len}, position {j} must stay");
+            }
+        }
+    }
+    assert_eq!(
+        moved.len(),
+        6,
+        "1 + 2 + 3 noised positions over the four lengths"
+    );
+
+    let (ds, _, _) = linear_dataset(4, 5);
+    let step = |noise: f64| {
+        let mut cfg = tiny("Toy-v0");
+        cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+        cfg.history = 3;
+        cfg.history_noise = noise;
+        let meta = D3dModel::fit_meta(&ds, &cfg);
+        let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
+        let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let batch = data.sample(&mut rng, cfg.batch_size, cfg.history);
+        tch::manual_seed(3);
+        model.train_step(&batch).expect("step")
+    };
+    assert_ne!(step(0.0).diffusion, step(0.5).diffusion);
+    let mut c = tiny("Toy-v0");
+    c.history_noise = -0.1;
+    let e = c.validate().expect_err("negative").to_string();
+    assert!(e.contains("history_noise"), "{e}");
+    let mut c = tiny("Toy-v0");
+    c.history_noise = 0.1;
+    c.plan_space = PlanSpace::Differences;
+    let e = c.validate().expect_err("differences").to_string();
+    assert!(e.contains("history_noise"), "{e}");
+    assert!(!toml::to_string(&tiny("Toy-v0"))
+        .expect("toml")
+        .contains("history_noise"));
 }
 
 /// `inverse_noise`: f_φ trains on noised next states; the diffusion terms draw the same noise

@@ -43,7 +43,7 @@ pub struct Agent {
 /// `expert` / `medium` (the shipped TD3 policies of `env`), `dapg` / `dapg-sample`, `random`,
 /// or a policy file.
 #[pyfunction]
-#[pyo3(signature = (source, env=None, estimation=None, seed=0, device="cpu", target_return=None, sampler=None, warm_start=None))]
+#[pyo3(signature = (source, env=None, estimation=None, seed=0, device="cpu", target_return=None, sampler=None, warm_start=None, history=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn load_agent(
     source: &str,
@@ -54,6 +54,7 @@ pub fn load_agent(
     target_return: Option<f64>,
     sampler: Option<&str>,
     warm_start: Option<&str>,
+    history: Option<usize>,
 ) -> PyResult<Agent> {
     let device = d3d_algos::runtime::parse_device(device).map_err(value_error)?;
     let sampler = sampler
@@ -72,6 +73,7 @@ pub fn load_agent(
         target_return,
         sampler,
         warm_start,
+        history,
     };
     let path = PathBuf::from(source);
     let mut loaded = if path.is_dir() {

@@ -188,6 +188,10 @@ def test_errors_are_python_exceptions_with_one_line(runs, tmp_path):
         d3d.load_agent(runs["bc"], env="Walker2d-v4")
     with pytest.raises(ValueError, match="sampler:"):
         d3d.load_agent(runs["d3d"], sampler="euler:3")
+    with pytest.raises(ValueError, match="--history: .*history 0 must lie in 1..="):
+        d3d.load_agent(runs["d3d"], history=0)
+    with pytest.raises(ValueError, match="--history: D3D's"):
+        d3d.load_agent(runs["dt"], history=1)
     with pytest.raises(ValueError, match="drop_rate"):
         d3d.evaluate(Linear(), "Hopper-v4", drop_rates=[1.0], progress=False)
     with pytest.raises(ValueError, match="env: a callable policy needs env"):

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use d3d_core::planning::D3dAgent;
+use d3d_core::planning::{D3dAgent, Planner};
 use d3d_core::sequence::{narrow_dims, NormalizerKind};
 use d3d_core::{Agent, Dataset, Estimation};
 use d3d_nn::d3d::{read_config, D3dConfig, D3dModel, DiffusionPlanner};
@@ -114,6 +114,10 @@ impl Algorithm for D3d {
                 .with_target_return(r)
                 .context_with(|| "--target-return")?;
         }
+        if let Some(c) = opts.history {
+            planner = planner.with_history(c).context_with(|| "--history")?;
+        }
+        let history = planner.history();
         let target_return = planner.target_return;
         let warm = sampler
             .warm_start
@@ -121,6 +125,7 @@ impl Algorithm for D3d {
         let mut extra = BTreeMap::new();
         extra.insert("run".into(), dir.display().to_string().into());
         extra.insert("target_return".into(), target_return.into());
+        extra.insert("history".into(), history.into());
         extra.insert("sampler".into(), sampler.sampler.to_string().into());
         extra.insert(
             "warm_start".into(),
@@ -130,7 +135,7 @@ impl Algorithm for D3d {
             algo: self.tag().into(),
             name: self.name().into(),
             summary: format!(
-                "D3D run {}, target return {target_return}, sampler {} (warm start {warm})",
+                "D3D run {}, target return {target_return}, history {history}, sampler {} (warm start {warm})",
                 dir.display(),
                 sampler.sampler
             ),

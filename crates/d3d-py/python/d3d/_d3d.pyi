@@ -38,6 +38,7 @@ def load_agent(
     target_return: float | None = None,
     sampler: str | None = None,
     warm_start: str | None = None,
+    history: int | None = None,
 ) -> Agent: ...
 def evaluate(
     agent: Agent | Callable[[npt.NDArray[np.float64], npt.NDArray[np.bool_]], Any],

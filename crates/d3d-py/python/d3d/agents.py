@@ -27,6 +27,7 @@ def load_agent(
     target_return: float | None = None,
     sampler: str | None = None,
     warm_start: str | None = None,
+    history: int | None = None,
 ) -> Agent:
     """An agent to run, batched: ``agent.reset(n)``, then ``agent.act(obs, dropped, rewards)``.
 
@@ -37,8 +38,8 @@ def load_agent(
     ``estimation`` is D3D's way of filling dropped frames (``iterative``, ``direct`` or ``hold``;
     every other agent holds the last received observation, RLRD counts a dropped frame as one
     more step of observation delay); ``seed`` seeds its sampler. D3D also takes the
-    CLI's ``target_return``, ``sampler`` (``ddim:STEPS``) and ``warm_start`` (``K0:STEPS`` or
-    ``off``).
+    CLI's ``target_return``, ``sampler`` (``ddim:STEPS``), ``warm_start`` (``K0:STEPS`` or
+    ``off``) and ``history`` (inpaint at most that many states, 1..=C).
     """
     return _d3d.load_agent(
         os.fspath(source),
@@ -49,6 +50,7 @@ def load_agent(
         target_return=target_return,
         sampler=sampler,
         warm_start=warm_start,
+        history=history,
     )
 
 
