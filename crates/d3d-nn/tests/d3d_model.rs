@@ -856,6 +856,23 @@ fn two_level_planner_resumes_and_validates() {
     );
 }
 
+/// One training step of a tiny Gaussian-normalized model on a linear toy dataset, its config
+/// edited by `edit`; the same batch and diffusion noise for every edit.
+fn one_toy_step(edit: impl FnOnce(&mut D3dConfig)) -> d3d_nn::d3d::Losses {
+    let (ds, _, _) = linear_dataset(4, 5);
+    let mut cfg = tiny("Toy-v0");
+    cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
+    cfg.sampler.clip_denoised = false;
+    edit(&mut cfg);
+    let meta = D3dModel::fit_meta(&ds, &cfg);
+    let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
+    let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let batch = data.sample(&mut rng, cfg.batch_size, cfg.history);
+    tch::manual_seed(3);
+    model.train_step(&batch).expect("step")
+}
+
 /// `history_noise`: noise lands on the inpainted states before each window's current one and
 /// nowhere else, at the std asked for; a training step with it differs from one without; a
 /// negative value, or one with a plan of differences, is refused; the key is left out at 0.
@@ -896,19 +913,11 @@ fn history_noise_noises_only_the_states_before_the_current_one() {
         "1 + 2 + 3 noised positions over the four lengths"
     );
 
-    let (ds, _, _) = linear_dataset(4, 5);
     let step = |noise: f64| {
-        let mut cfg = tiny("Toy-v0");
-        cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
-        cfg.history = 3;
-        cfg.history_noise = noise;
-        let meta = D3dModel::fit_meta(&ds, &cfg);
-        let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
-        let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let batch = data.sample(&mut rng, cfg.batch_size, cfg.history);
-        tch::manual_seed(3);
-        model.train_step(&batch).expect("step")
+        one_toy_step(|cfg| {
+            cfg.history = 3;
+            cfg.history_noise = noise;
+        })
     };
     assert_ne!(step(0.0).diffusion, step(0.5).diffusion);
     let mut c = tiny("Toy-v0");
@@ -930,20 +939,7 @@ fn history_noise_noises_only_the_states_before_the_current_one() {
 #[test]
 fn inverse_noise_noises_only_the_inverse_dynamics_pairs() {
     let _g = setup();
-    let (ds, _, _) = linear_dataset(4, 5);
-    let step = |noise: f64| {
-        let mut cfg = tiny("Toy-v0");
-        cfg.normalizer = d3d_core::sequence::NormalizerKind::Gaussian;
-        cfg.sampler.clip_denoised = false;
-        cfg.inverse_noise = noise;
-        let meta = D3dModel::fit_meta(&ds, &cfg);
-        let data = TrainData::new(&ds, &cfg, &meta.normalizer, Device::Cpu).expect("data");
-        let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let batch = data.sample(&mut rng, cfg.batch_size, cfg.history);
-        tch::manual_seed(3);
-        model.train_step(&batch).expect("step")
-    };
+    let step = |noise: f64| one_toy_step(|cfg| cfg.inverse_noise = noise);
     let (plain, noised) = (step(0.0), step(0.5));
     assert_eq!(plain.diffusion, noised.diffusion);
     assert_ne!(plain.inverse, noised.inverse);
