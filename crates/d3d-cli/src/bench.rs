@@ -570,6 +570,7 @@ fn time_train_step(
     );
     let f = (Kind::Float, dev);
     let batch = SequenceBatch {
+        actions: None,
         states: Tensor::randn([b, h, o], f).clamp(-1.0, 1.0),
         returns: Tensor::rand([b, 1], f),
         history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, dev)),

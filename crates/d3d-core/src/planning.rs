@@ -42,6 +42,14 @@ pub trait Planner {
     }
     /// a_t = f(s_t, s_{t+1}) for each pair.
     fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError>;
+    /// For a planner that plans actions beside the states (Diffuser's [s, a] rows): the
+    /// actions of the plans of its last `plan`/`plan_warm` call (H per plan, in the order of
+    /// the plans), taken once. The agent then acts with the plan's action at the current
+    /// position instead of `inverse`, and passes each hint's rows as the state followed by
+    /// its planned action. The default plans states only: None.
+    fn take_actions(&mut self) -> Option<Vec<Vec<Vec<f32>>>> {
+        None
+    }
 }
 
 /// The direct mode's chain of plans anchored at the last real state.
@@ -61,6 +69,8 @@ struct EnvMemory {
     plan: Vec<Vec<f64>>,
     /// How many history states `plan` was conditioned on (its current position + 1).
     plan_hist: usize,
+    /// The actions of `plan`, one per state, from a planner that plans them (else empty).
+    actions: Vec<Vec<f32>>,
     anchor: Option<Anchor>,
     last_real: Vec<f64>,
     /// Just reset: the first `act` sees the reset observation, already planned from.
@@ -125,16 +135,49 @@ impl<P: Planner> D3dAgent<P> {
             .iter()
             .map(|i| {
                 let m = &self.mem[*i];
-                (warm && !m.plan.is_empty()).then(|| shifted(&m.plan, m.plan_hist, m.hist.len()))
+                (warm && !m.plan.is_empty()).then(|| {
+                    // a planner that plans actions gets them back after each state
+                    let rows: Vec<Vec<f64>> = if m.actions.len() == m.plan.len() {
+                        m.plan
+                            .iter()
+                            .zip(&m.actions)
+                            .map(|(s, a)| {
+                                s.iter()
+                                    .copied()
+                                    .chain(a.iter().map(|x| f64::from(*x)))
+                                    .collect()
+                            })
+                            .collect()
+                    } else {
+                        m.plan.clone()
+                    };
+                    shifted(&rows, m.plan_hist, m.hist.len())
+                })
             })
             .collect();
         let plans = self.checked_plan(&hists, &hints)?;
-        for (i, p) in idx.iter().zip(plans) {
+        let actions = self.checked_actions(plans.len())?;
+        for (k, (i, p)) in idx.iter().zip(plans).enumerate() {
             let m = &mut self.mem[*i];
             m.plan = p;
             m.plan_hist = m.hist.len();
+            m.actions = actions.as_ref().map_or_else(Vec::new, |a| a[k].clone());
         }
         Ok(())
+    }
+
+    /// The planner's actions for its last `n` plans, if it plans them, checked for shape.
+    fn checked_actions(&mut self, n: usize) -> Result<Option<Vec<Vec<Vec<f32>>>>, EnvError> {
+        let actions = self.planner.take_actions();
+        let h = self.planner.horizon();
+        if let Some(a) = &actions {
+            if a.len() != n || a.iter().any(|p| p.len() != h) {
+                return Err(EnvError::Invalid(
+                    "the planner returned actions of the wrong shape".into(),
+                ));
+            }
+        }
+        Ok(actions)
     }
 
     fn checked_plan(
@@ -166,6 +209,8 @@ impl<P: Planner> D3dAgent<P> {
             let hist: Vec<Vec<f64>> = a.plan[start..].to_vec();
             let len = hist.len();
             let mut plans = self.checked_plan(&[hist], &[None])?;
+            // an estimate's plan acts for no env: its actions are dropped
+            self.checked_actions(1)?;
             a = Anchor {
                 plan: plans.remove(0),
                 pos: len - 1,
@@ -261,6 +306,18 @@ impl<P: Planner> Agent for D3dAgent<P> {
                 plan: m.plan.clone(),
                 pos: m.hist.len() - 1,
             });
+        }
+        // a planner that plans actions: each env's plan has a_t at its current position
+        if self
+            .mem
+            .iter()
+            .all(|m| !m.actions.is_empty() && m.actions.len() == m.plan.len())
+        {
+            return Ok(self
+                .mem
+                .iter()
+                .map(|m| m.actions[m.hist.len().saturating_sub(1)].clone())
+                .collect());
         }
         let pairs: Vec<(Vec<f64>, Vec<f64>)> = self
             .mem
@@ -425,6 +482,83 @@ mod tests {
     fn hold_repeats_the_last_real_state() {
         let (subs, _) = drive(Estimation::Hold, &[false, true, true]);
         assert_eq!(subs, vec![None, Some(real(1)), Some(real(1))]);
+    }
+
+    /// [`Tagged`] that also plans actions: plan k's action at position j is [100 k + j].
+    struct WithActions {
+        inner: Tagged,
+        actions: Option<Vec<Vec<Vec<f32>>>>,
+    }
+
+    impl Planner for WithActions {
+        fn horizon(&self) -> usize {
+            self.inner.h
+        }
+        fn history(&self) -> usize {
+            self.inner.c
+        }
+        fn plan(&mut self, hist: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+            let first = self.inner.calls;
+            let plans = self.inner.plan(hist)?;
+            self.actions = Some(
+                (first..self.inner.calls)
+                    .map(|k| {
+                        (0..self.inner.h)
+                            .map(|j| vec![(100 * k + j) as f32])
+                            .collect()
+                    })
+                    .collect(),
+            );
+            Ok(plans)
+        }
+        fn plan_warm(
+            &mut self,
+            hist: &[Vec<Vec<f64>>],
+            warm: &[Option<Vec<Vec<f64>>>],
+        ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
+            self.inner.hints.extend(warm.iter().cloned());
+            self.plan(hist)
+        }
+        fn inverse(&mut self, _: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError> {
+            panic!("a planner that plans actions is not asked for f(s, s')")
+        }
+        fn take_actions(&mut self) -> Option<Vec<Vec<Vec<f32>>>> {
+            self.actions.take()
+        }
+    }
+
+    #[test]
+    fn a_planner_that_plans_actions_acts_with_the_action_at_the_current_position() {
+        let p = WithActions {
+            inner: Tagged {
+                h: 5,
+                c: 2,
+                calls: 0,
+                hists: vec![],
+                hints: vec![],
+            },
+            actions: None,
+        };
+        let mut agent = D3dAgent::new(p, Estimation::Direct).expect("agent");
+        agent.reset(&[0], &[real(0)]).expect("reset");
+        // plan 0 at reset, position 0
+        let a = agent.act(&[Some(real(0))], &[0.0], &[true]).expect("act");
+        assert_eq!(a, vec![vec![0.0]]);
+        // plan 1 from [s0, s1], position 1
+        let a = agent.act(&[Some(real(1))], &[0.0], &[true]).expect("act");
+        assert_eq!(a, vec![vec![101.0]]);
+        // the hint of plan 1 is plan 0 with its actions after each state
+        let hint = agent.planner.inner.hints[1].clone().expect("hint");
+        assert_eq!(hint[0], vec![-1.0, 0.0, 0.0]);
+        assert_eq!(hint[2], vec![0.0, 2.0, 2.0]);
+        // five drops: the fourth estimate is past plan 1's end (H = 5, anchored at position
+        // 1), so direct regenerates (plan 5, made before that step's replan); the env still
+        // acts on its own replans
+        for t in 2..7 {
+            let a = agent.act(&[None], &[0.0], &[true]).expect("act");
+            let k = if t >= 5 { t + 1 } else { t };
+            assert_eq!(a, vec![vec![(100 * k + 1) as f32]], "step {t}");
+        }
     }
 
     #[test]

@@ -130,6 +130,17 @@ pub struct D3dConfig {
     /// is one) or `differences`, see [`PlanSpace`].
     #[serde(default, skip_serializing_if = "PlanSpace::is_states")]
     pub plan_space: PlanSpace,
+    /// Plan the actions beside the states (Diffuser's joint [s, a] rows) and act with the
+    /// plan's a_t instead of f_φ(s_t, ŝ_{t+1}) (DD: false, inverse dynamics; a config without
+    /// the key is false). The history inpaints states only; the planned states still serve
+    /// Algorithm 1's estimates, and f_φ still trains (for `d3d eval` of the states alone).
+    /// One level, `plan_space = "states"`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub plan_actions: bool,
+    /// With `plan_actions`: the loss weight of the planned a_t against 1 for the other entries
+    /// (Diffuser: 10; a config without the key is 1).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub action_weight: f64,
 }
 
 /// The sequence the noise model denoises.
@@ -177,6 +188,10 @@ fn one() -> f64 {
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 /// The coarse level of a two-level planner (DiffuserLite's plan refinement, one coarse level).
@@ -258,6 +273,8 @@ impl Preset {
             seed: 0,
             coarse: None,
             plan_space: PlanSpace::States,
+            plan_actions: false,
+            action_weight: 1.0,
         };
         // the paper's Adroit horizons (Table II): pen 20, the other hand tasks 40
         let adroit = if env.starts_with("AdroitHandPen") {
@@ -380,11 +397,13 @@ impl D3dConfig {
                 self.next_state_weight
             ));
         }
-        if !(self.history_noise.is_finite() && self.history_noise >= 0.0) {
-            return bad(format!(
-                "history_noise {} must be a number ≥ 0",
-                self.history_noise
-            ));
+        for (name, sigma) in [
+            ("history_noise", self.history_noise),
+            ("inverse_noise", self.inverse_noise),
+        ] {
+            if !(sigma.is_finite() && sigma >= 0.0) {
+                return bad(format!("{name} {sigma} must be a number ≥ 0"));
+            }
         }
         if self.history_noise > 0.0 && self.plan_space != PlanSpace::States {
             return bad(
@@ -392,11 +411,18 @@ impl D3dConfig {
                     .into(),
             );
         }
-        if !(self.inverse_noise.is_finite() && self.inverse_noise >= 0.0) {
+        if !(self.action_weight.is_finite() && self.action_weight > 0.0) {
             return bad(format!(
-                "inverse_noise {} must be a number ≥ 0",
-                self.inverse_noise
+                "action_weight {} must be a positive number",
+                self.action_weight
             ));
+        }
+        if self.plan_actions && (self.coarse.is_some() || self.plan_space != PlanSpace::States) {
+            return bad(
+                "plan_actions plans one level of states and actions: remove [coarse] and \
+                 plan_space"
+                    .into(),
+            );
         }
         if !(0.0..=1.0).contains(&self.start_share) {
             return bad(format!(
@@ -522,6 +548,8 @@ pub struct SequenceBatch {
     pub a: Tensor,
     /// With a coarse level: its windows [B, tokens, obs] (normalized) and their R(τ) [B, 1].
     pub coarse: Option<(Tensor, Tensor)>,
+    /// With `plan_actions`: the windows' actions [B, H, act] (raw).
+    pub actions: Option<Tensor>,
 }
 
 /// A dataset ready for training: windows, normalized states on the device, transition pairs.
@@ -539,6 +567,8 @@ pub struct TrainData {
     start_share: f64,
     /// (stride, tokens) of the coarse level.
     coarse: Option<(usize, usize)>,
+    /// Windows carry their actions (`plan_actions`).
+    actions: bool,
 }
 
 impl TrainData {
@@ -588,6 +618,7 @@ impl TrainData {
             starts,
             start_share: cfg.start_share,
             coarse: cfg.coarse.as_ref().map(|k| (k.stride, k.tokens)),
+            actions: cfg.plan_actions,
         })
     }
 
@@ -645,8 +676,12 @@ impl TrainData {
         });
         let idx = Tensor::from_slice(&rows).to_device(dev);
         let pidx = Tensor::from_slice(&pair_rows).to_device(dev);
+        let act_dim = self.act.size()[1];
         SequenceBatch {
             coarse,
+            actions: self
+                .actions
+                .then(|| self.act.index_select(0, &idx).reshape([b, h, act_dim])),
             states: self.obs.index_select(0, &idx).reshape([b, h, obs_dim]),
             returns: Tensor::from_slice(&returns).reshape([b, 1]).to_device(dev),
             history: Tensor::from_slice(&lengths).to_device(dev),
@@ -727,6 +762,8 @@ impl D3dModel {
         };
         tch::manual_seed(cfg.seed as i64);
         let (obs, act) = (meta.obs_dim as i64, meta.act_dim as i64);
+        // the fine level's rows: the state, and with plan_actions the action beside it
+        let width = if cfg.plan_actions { obs + act } else { obs };
         let vs = VarStore::new(device);
         // the fine level's parameters: `unet.*` or `transformer.*`
         let fine_net = |root: nn::Path| {
@@ -737,7 +774,7 @@ impl D3dModel {
             };
             Denoiser::new(
                 &(root / name),
-                obs,
+                width,
                 cfg.backbone,
                 &cfg.unet,
                 cfg.transformer.as_ref(),
@@ -852,7 +889,17 @@ impl D3dModel {
         let c = self.cfg.history as i64;
         let h = self.cfg.horizon as i64;
         let bsz = b.states.size()[0];
-        let x0 = self.encode(&b.states);
+        let x0 = match (&b.actions, self.cfg.plan_actions) {
+            (Some(a), true) => Tensor::cat(&[&b.states, a], 2),
+            (None, false) => self.encode(&b.states),
+            _ => {
+                return Err(NnError::Invalid(
+                    "a batch with window actions for a model that plans states only, or none \
+                     for one that plans actions"
+                        .into(),
+                ))
+            }
+        };
         let history = x0.narrow(1, 0, c);
         let history = if self.cfg.history_noise > 0.0 {
             noised_history(&history, &b.history, self.cfg.history_noise)
@@ -861,6 +908,11 @@ impl D3dModel {
         };
         let inpaint =
             Inpaint::prefix(&history, &b.history, h)?.with_next_weight(self.cfg.next_state_weight);
+        let inpaint = if self.cfg.plan_actions {
+            inpaint.states_only(self.meta.obs_dim as i64, self.cfg.action_weight)?
+        } else {
+            inpaint
+        };
         let inpaint = match &self.cfg.coarse {
             // the fine plan's end point: the state `stride` steps after the current one
             Some(k) => {
@@ -943,6 +995,8 @@ impl D3dModel {
     /// previous plans moved to these positions) and the config's `sampler.warm_start`, sampling
     /// starts from `warm` noised to its k0; without either, from noise. With a coarse level the
     /// coarse plan is drawn first and sets the fine plan's end point (see [`CoarseConfig`]).
+    /// With `plan_actions` the rows are [s, a] (obs + act wide; `warm` too), the history fixing
+    /// the states only.
     pub fn sample_normalized(
         &self,
         history: &Tensor,
@@ -954,6 +1008,20 @@ impl D3dModel {
         let n = history.size()[0];
         let h = self.cfg.horizon as i64;
         let obs = self.meta.obs_dim as i64;
+        if self.cfg.plan_actions {
+            let act = self.meta.act_dim as i64;
+            let [_, c, _] = history.size()[..] else {
+                return Err(NnError::Invalid(format!(
+                    "history {:?} must be [N, C, obs]",
+                    history.size()
+                )));
+            };
+            let blank = Tensor::zeros([n, c, act], (history.kind(), history.device()));
+            let rows = Tensor::cat(&[history, &blank], 2);
+            let inpaint = Inpaint::prefix(&rows, lengths, h)?.states_only(obs, 1.0)?;
+            let shape = [n, h, obs + act];
+            return self.sample_level(&self.ema_unet, &inpaint, shape, returns, warm, seed);
+        }
         let inpaint = Inpaint::prefix(history, lengths, h)?;
         if self.steps.is_some() {
             // in the space of steps: the history and the warm plan encoded, the plan summed
@@ -1207,6 +1275,9 @@ pub struct DiffusionPlanner {
     pub action_bounds: Option<(Vec<f32>, Vec<f32>)>,
     /// States inpainted at most (1..=C; the config's C unless [`Self::with_history`] set it).
     history: usize,
+    /// With `plan_actions`: the actions of the last `plan_warm` call's plans (clamped to
+    /// `action_bounds`), until [`Planner::take_actions`] takes them.
+    actions: Option<Vec<Vec<Vec<f32>>>>,
 }
 
 fn planner_err(e: impl std::fmt::Display) -> EnvError {
@@ -1223,6 +1294,7 @@ impl DiffusionPlanner {
             target_return,
             action_bounds: None,
             history,
+            actions: None,
         }
     }
 
@@ -1252,25 +1324,46 @@ impl DiffusionPlanner {
     }
 
     fn normalized(&self, states: &[&Vec<f64>]) -> Result<Tensor, EnvError> {
+        self.normalized_rows(states, 0)
+    }
+
+    /// Rows of a state and `extra` trailing entries (a planned action, kept raw) -> [N, obs +
+    /// extra] with the state normalized.
+    fn normalized_rows(&self, rows: &[&Vec<f64>], extra: usize) -> Result<Tensor, EnvError> {
         let d = self.model.meta.obs_dim;
-        let mut flat = Vec::with_capacity(states.len() * d);
-        for s in states {
-            if s.len() != d {
+        let w = d + extra;
+        let mut flat = Vec::with_capacity(rows.len() * w);
+        for s in rows {
+            if s.len() != w {
                 return Err(EnvError::Dimension {
                     what: "d3d planner state".into(),
-                    expected: d,
+                    expected: w,
                     got: s.len(),
                 });
             }
-            flat.extend(
-                s.iter()
-                    .enumerate()
-                    .map(|(j, x)| self.model.meta.normalizer.normalize_one(j, *x) as f32),
-            );
+            flat.extend(s.iter().enumerate().map(|(j, x)| {
+                if j < d {
+                    self.model.meta.normalizer.normalize_one(j, *x) as f32
+                } else {
+                    *x as f32
+                }
+            }));
         }
         Ok(Tensor::from_slice(&flat)
-            .reshape([states.len() as i64, d as i64])
+            .reshape([rows.len() as i64, w as i64])
             .to_device(self.model.device()))
+    }
+
+    /// An action clamped to `action_bounds` where set.
+    fn bounded(&self, row: &[f32]) -> Vec<f32> {
+        match &self.action_bounds {
+            Some((lo, hi)) => row
+                .iter()
+                .zip(lo.iter().zip(hi))
+                .map(|(x, (l, u))| x.clamp(*l, *u))
+                .collect(),
+            None => row.to_vec(),
+        }
     }
 }
 
@@ -1288,13 +1381,20 @@ impl Planner for DiffusionPlanner {
     }
 
     /// Warm-starts (with the config's `sampler.warm_start`) when every entry has a hint; a
-    /// batch with an episode's first plan in it starts from noise.
+    /// batch with an episode's first plan in it starts from noise. With `plan_actions` a hint's
+    /// rows carry the previous plan's action after its state (as [`D3dAgent`] passes them),
+    /// and the plans' actions wait for [`Planner::take_actions`].
+    ///
+    /// [`D3dAgent`]: d3d_core::planning::D3dAgent
     fn plan_warm(
         &mut self,
         hist: &[Vec<Vec<f64>>],
         warm: &[Option<Vec<Vec<f64>>>],
     ) -> Result<Vec<Vec<Vec<f64>>>, EnvError> {
         let (h, c, d) = (self.horizon(), self.history(), self.model.meta.obs_dim);
+        let act = self.model.meta.act_dim;
+        let extra = if self.model.cfg.plan_actions { act } else { 0 };
+        self.actions = None;
         // the model's history tensor has C rows; a shorter history cap only shortens lengths
         let rows_c = self.model.cfg.history;
         let n = hist.len();
@@ -1329,10 +1429,11 @@ impl Planner for DiffusionPlanner {
                         .all(|w| w.as_ref().is_some_and(|p| p.len() == h)) =>
             {
                 let rows: Vec<&Vec<f64>> = warm.iter().flatten().flatten().collect();
-                Some(
-                    self.normalized(&rows)?
-                        .reshape([n as i64, h as i64, d as i64]),
-                )
+                Some(self.normalized_rows(&rows, extra)?.reshape([
+                    n as i64,
+                    h as i64,
+                    (d + extra) as i64,
+                ]))
             }
             _ => None,
         };
@@ -1344,6 +1445,17 @@ impl Planner for DiffusionPlanner {
         .map_err(planner_err)?;
         let flat: Vec<f32> =
             Vec::<f32>::try_from(x.to_device(Device::Cpu).flatten(0, -1)).map_err(planner_err)?;
+        let w = d + extra;
+        if extra > 0 {
+            let actions = (0..n)
+                .map(|i| {
+                    (0..h)
+                        .map(|k| self.bounded(&flat[(i * h + k) * w + d..(i * h + k + 1) * w]))
+                        .collect()
+                })
+                .collect();
+            self.actions = Some(actions);
+        }
         let norm = &self.model.meta.normalizer;
         Ok(hist
             .iter()
@@ -1354,12 +1466,16 @@ impl Planner for DiffusionPlanner {
                         // the inpainted history, exactly as given
                         Some(s) => s.clone(),
                         None => (0..d)
-                            .map(|j| norm.unnormalize_one(j, f64::from(flat[(i * h + k) * d + j])))
+                            .map(|j| norm.unnormalize_one(j, f64::from(flat[(i * h + k) * w + j])))
                             .collect(),
                     })
                     .collect()
             })
             .collect())
+    }
+
+    fn take_actions(&mut self) -> Option<Vec<Vec<Vec<f32>>>> {
+        self.actions.take()
     }
 
     fn inverse(&mut self, pairs: &[(Vec<f64>, Vec<f64>)]) -> Result<Vec<Vec<f32>>, EnvError> {
@@ -1372,17 +1488,7 @@ impl Planner for DiffusionPlanner {
             .to_device(Device::Cpu);
         let act = self.model.meta.act_dim;
         let flat: Vec<f32> = Vec::<f32>::try_from(a.flatten(0, -1)).map_err(planner_err)?;
-        Ok(flat
-            .chunks(act)
-            .map(|row| match &self.action_bounds {
-                Some((lo, hi)) => row
-                    .iter()
-                    .zip(lo.iter().zip(hi))
-                    .map(|(x, (l, u))| x.clamp(*l, *u))
-                    .collect(),
-                None => row.to_vec(),
-            })
-            .collect())
+        Ok(flat.chunks(act).map(|row| self.bounded(row)).collect())
     }
 }
 

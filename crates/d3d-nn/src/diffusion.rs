@@ -630,6 +630,9 @@ pub struct Inpaint {
     mask: Tensor,
     /// The loss weight of the first free position (s_{t+1} after a prefix; 1: uniform).
     next_weight: f64,
+    /// With [`Self::states_only`]: the columns a conditioned row fixes (the state's; the
+    /// others hold actions and stay free) and the loss weight of the current row's actions.
+    columns: Option<(i64, f64)>,
 }
 
 impl Inpaint {
@@ -647,6 +650,7 @@ impl Inpaint {
             values,
             mask,
             next_weight: 1.0,
+            columns: None,
         })
     }
 
@@ -693,13 +697,48 @@ impl Inpaint {
 
     /// x: [B, H, obs] -> x with the conditioned states replaced.
     pub fn apply(&self, x: &Tensor) -> Tensor {
-        self.values.to_kind(x.kind()).where_self(&self.mask, x)
+        self.values
+            .to_kind(x.kind())
+            .where_self(&self.full_mask(), x)
+    }
+
+    /// This conditioning on the first `cols` columns of each row only: the rows of a plan that
+    /// also holds actions (`[s, a]`), whose history states are known and actions free. The
+    /// actions of the current row (the last conditioned one, a_t) get loss weight
+    /// `action_weight` (Diffuser weighs a_0 ×10). cols in 1..=width.
+    pub fn states_only(mut self, cols: i64, action_weight: f64) -> Result<Self, NnError> {
+        let width = self.values.size()[2];
+        if !(1..=width).contains(&cols) {
+            return Err(NnError::Invalid(format!(
+                "inpaint: {cols} state columns of rows {width} wide"
+            )));
+        }
+        self.columns = Some((cols, action_weight));
+        Ok(self)
+    }
+
+    /// 1 at the columns a conditioned row fixes: [1, 1, width] (all of them without
+    /// [`Self::states_only`]).
+    fn column_mask(&self) -> Option<Tensor> {
+        let (cols, _) = self.columns?;
+        let width = self.values.size()[2];
+        let col = Tensor::arange(width, (Kind::Int64, self.values.device()));
+        Some(col.lt(cols).view([1, 1, width]))
+    }
+
+    /// [B, H, 1] (whole rows) or [B, H, width] (with [`Self::states_only`]) bool.
+    fn full_mask(&self) -> Tensor {
+        match self.column_mask() {
+            Some(c) => self.mask.logical_and(&c),
+            None => self.mask.shallow_clone(),
+        }
     }
 
     /// Loss weights: 0 at conditioned states, 1 elsewhere. -> [B, H, 1] float
     pub fn loss_weight(&self) -> Tensor {
-        let free = self.mask.logical_not().to_kind(Kind::Float);
-        if self.next_weight == 1.0 {
+        let free = self.full_mask().logical_not().to_kind(Kind::Float);
+        let action_weight = self.columns.map_or(1.0, |(_, w)| w);
+        if self.next_weight == 1.0 && action_weight == 1.0 {
             return free;
         }
         // the first free position after a prefix is s_{t+1}, the state the inverse dynamics
@@ -707,8 +746,17 @@ impl Inpaint {
         let h = self.mask.size()[1];
         let first = self.mask.logical_not().to_kind(Kind::Int64).argmax(1, true);
         let pos = Tensor::arange(h, (Kind::Int64, self.mask.device())).view([1, h, 1]);
-        let next = pos.eq_tensor(&first).to_kind(Kind::Float) * &free;
-        &free + next * (self.next_weight - 1.0)
+        let next = pos.eq_tensor(&first).to_kind(Kind::Float);
+        let Some(states) = self.column_mask() else {
+            return &free + next * &free * (self.next_weight - 1.0);
+        };
+        let states = states.to_kind(Kind::Float);
+        let actions = 1.0 - &states;
+        // the current row: the one before s_{t+1}, where the plan's a_t is
+        let current = pos.eq_tensor(&(&first - 1)).to_kind(Kind::Float);
+        &free
+            + next * &states * &free * (self.next_weight - 1.0)
+            + current * actions * &free * (action_weight - 1.0)
     }
 
     /// This conditioning with state `goal[b]` also fixed at position `pos[b]` of sequence b
@@ -751,7 +799,8 @@ impl Inpaint {
         self
     }
 
-    /// [B, H, 1] bool.
+    /// [B, H, 1] bool: the conditioned rows (all their columns, or the state columns with
+    /// [`Self::states_only`]).
     pub fn mask(&self) -> &Tensor {
         &self.mask
     }

@@ -156,6 +156,7 @@ fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone, space: Pla
     let x = Tensor::from_slice(&traj).reshape([1, h, 3]);
     let b = 16;
     let batch = SequenceBatch {
+        actions: None,
         states: x.repeat([b, 1, 1]),
         returns: Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
         history: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
@@ -604,6 +605,7 @@ fn bench_cpu_preset() {
         cfg.batch_size as i64,
     );
     let batch = SequenceBatch {
+        actions: None,
         states: Tensor::randn([b, h, 11], (Kind::Float, Device::Cpu)).clamp(-1.0, 1.0),
         returns: Tensor::rand([b, 1], (Kind::Float, Device::Cpu)),
         history: Tensor::randint_low(1, c + 1, [b], (Kind::Int64, Device::Cpu)),
@@ -716,6 +718,7 @@ fn two_level_overfit(backbone: Backbone) {
     let b = 16;
     let coarse_rows = Tensor::from_slice(&[0i64, 4, 8, 12, 16, 20]);
     let batch = SequenceBatch {
+        actions: None,
         states: x.narrow(1, 0, 8).repeat([b, 1, 1]),
         returns: Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
         history: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
@@ -741,6 +744,7 @@ fn two_level_overfit(backbone: Backbone) {
     );
     // a one-level batch for a two-level model is refused
     let one = SequenceBatch {
+        actions: None,
         coarse: None,
         ..batch
     };
@@ -950,4 +954,163 @@ fn inverse_noise_noises_only_the_inverse_dynamics_pairs() {
     assert!(!toml::to_string(&tiny("Toy-v0"))
         .expect("toml")
         .contains("inverse_noise"));
+}
+
+/// `plan_actions`: the rows are [s, a], the history fixes the states only, and the current
+/// row's action carries `action_weight`; a tiny model overfits one trajectory with its actions,
+/// its plans return them, and Algorithm 1's agent acts with the plan's a_t; bad combinations
+/// are refused and the keys are absent from a config without them.
+#[test]
+fn plan_actions_plans_and_acts_with_the_trajectory_actions() {
+    let _g = setup();
+    use d3d_core::eval::Agent;
+    use d3d_core::planning::{D3dAgent, Estimation};
+    use d3d_nn::diffusion::Inpaint;
+
+    // loss weights: rows 0..len fix 3 state columns; a_t (row len − 1) weighs 10
+    let hist = Tensor::zeros([1, 2, 5], (Kind::Float, Device::Cpu));
+    let len = Tensor::from_slice(&[2i64]);
+    let w = Inpaint::prefix(&hist, &len, 4)
+        .expect("prefix")
+        .states_only(3, 10.0)
+        .expect("columns")
+        .loss_weight();
+    let w: Vec<f32> = Vec::try_from(w.flatten(0, -1)).expect("weights");
+    let row = |r: usize| w[r * 5..(r + 1) * 5].to_vec();
+    assert_eq!(row(0), vec![0.0, 0.0, 0.0, 1.0, 1.0]);
+    assert_eq!(row(1), vec![0.0, 0.0, 0.0, 10.0, 10.0]);
+    assert_eq!(row(2), vec![1.0; 5]);
+    assert!(Inpaint::prefix(&hist, &len, 4)
+        .expect("prefix")
+        .states_only(6, 1.0)
+        .is_err());
+
+    let h = 8i64;
+    let mut cfg = tiny("Toy-v0");
+    cfg.prediction = Prediction::X0;
+    cfg.plan_actions = true;
+    cfg.action_weight = 10.0;
+    cfg.unet = UnetConfig {
+        dim: 16,
+        dim_mults: vec![1, 2],
+        condition_dropout: 0.0,
+        ..UnetConfig::default()
+    };
+    cfg.diffusion_steps = 20;
+    cfg.sampler.sampler = Sampler::Ddim {
+        steps: 10,
+        eta: 0.0,
+    };
+    cfg.lr = 2e-3;
+    cfg.ema_every = 1;
+    cfg.ema_start = usize::MAX;
+    let mut model = D3dModel::new(&cfg, identity_meta(3, 1), Device::Cpu).expect("model");
+    let traj: Vec<f32> = (0..h)
+        .flat_map(|t| {
+            let t = t as f32;
+            [
+                0.8 * (0.4 * t).sin(),
+                0.8 * (0.4 * t).cos(),
+                0.5 * (0.2 * t).sin(),
+            ]
+        })
+        .collect();
+    let acts: Vec<f32> = (0..h).map(|t| 0.6 * (0.5 * t as f32).cos()).collect();
+    let x = Tensor::from_slice(&traj).reshape([1, h, 3]);
+    let a = Tensor::from_slice(&acts).reshape([1, h, 1]);
+    let b = 16;
+    let batch = SequenceBatch {
+        states: x.repeat([b, 1, 1]),
+        returns: Tensor::full([b, 1], 0.5, (Kind::Float, Device::Cpu)),
+        history: Tensor::ones([b], (Kind::Int64, Device::Cpu)),
+        s: x.narrow(1, 0, 1).squeeze_dim(1).repeat([b, 1]),
+        s_next: x.narrow(1, 1, 1).squeeze_dim(1).repeat([b, 1]),
+        a: a.narrow(1, 0, 1).squeeze_dim(1).repeat([b, 1]),
+        coarse: None,
+        actions: Some(a.repeat([b, 1, 1])),
+    };
+    let states_only = SequenceBatch {
+        states: batch.states.shallow_clone(),
+        returns: batch.returns.shallow_clone(),
+        history: batch.history.shallow_clone(),
+        s: batch.s.shallow_clone(),
+        s_next: batch.s_next.shallow_clone(),
+        a: batch.a.shallow_clone(),
+        coarse: None,
+        actions: None,
+    };
+    assert!(
+        model.train_step(&states_only).is_err(),
+        "a batch without actions"
+    );
+    tch::manual_seed(0);
+    let mut last = 0.0;
+    for _ in 0..1500 {
+        last = model.train_step(&batch).expect("step").diffusion;
+    }
+    assert!(last < 0.05, "diffusion loss {last}");
+    let ones = Tensor::ones([4], (Kind::Int64, Device::Cpu));
+    let returns = Tensor::full([4, 1], 0.5, (Kind::Float, Device::Cpu));
+    let hist = x.narrow(1, 0, cfg.history as i64).repeat([4, 1, 1]);
+    let got = model
+        .sample_normalized(&hist, &ones, &returns, None, Some(1))
+        .expect("sample");
+    assert_eq!(got.size(), [4, h, 4]);
+    let want = Tensor::cat(&[&x, &a], 2).repeat([4, 1, 1]);
+    let err = (&got - &want).abs().max().double_value(&[]);
+    assert!(err < 0.1, "max error of the [s, a] plan {err}");
+    // the history's state is exact, its action is the model's
+    let s0 = (got.select(1, 0).narrow(1, 0, 3) - x.select(1, 0).repeat([4, 1]))
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert_eq!(s0, 0.0);
+
+    // through the planner and Algorithm 1: plans are states, the agent acts with the plan's a_t
+    let mut p = DiffusionPlanner::new(model);
+    p.action_bounds = Some((vec![-1.0], vec![0.5]));
+    let s0: Vec<f64> = traj[..3].iter().map(|v| f64::from(*v)).collect();
+    let plans = p.plan(&[vec![s0.clone()]]).expect("plan");
+    assert!(plans[0].iter().all(|s| s.len() == 3));
+    let planned = p.take_actions().expect("actions");
+    assert_eq!((planned.len(), planned[0].len()), (1, h as usize));
+    // a_0 = 0.6 is above the bound 0.5
+    assert_eq!(planned[0][0], vec![0.5]);
+    assert!(p.take_actions().is_none(), "taken once");
+    p.action_bounds = None;
+    // the replans after the first start from the previous plan's [s, a] rows
+    p.model.cfg.sampler.warm_start = Some(WarmStartConfig { k0: 9, steps: 5 });
+    let mut agent = D3dAgent::new(p, Estimation::Iterative).expect("agent");
+    agent.reset(&[0], std::slice::from_ref(&s0)).expect("reset");
+    let a0 = agent.act(&[Some(s0)], &[0.0], &[true]).expect("act");
+    assert!(
+        (a0[0][0] - acts[0]).abs() < 0.1,
+        "a_0 {a0:?} against {}",
+        acts[0]
+    );
+    // a dropped step: estimated, replanned warm from the [s, a] hint, acted on
+    let a1 = agent.act(&[None], &[0.0], &[true]).expect("act");
+    assert!(
+        (a1[0][0] - acts[1]).abs() < 0.1,
+        "a_1 {a1:?} against {}",
+        acts[1]
+    );
+
+    // refused: with a coarse level, with differences, a weight ≤ 0; absent keys by default
+    let mut bad = tiny("Toy-v0");
+    bad.plan_actions = true;
+    bad.plan_space = PlanSpace::Differences;
+    assert!(bad.validate().is_err());
+    let mut bad = two_level("Toy-v0");
+    bad.plan_actions = true;
+    assert!(bad.validate().is_err());
+    let mut bad = tiny("Toy-v0");
+    bad.action_weight = 0.0;
+    let e = bad.validate().expect_err("weight 0").to_string();
+    assert!(e.contains("action_weight"), "{e}");
+    let text = toml::to_string(&tiny("Toy-v0")).expect("toml");
+    assert!(!text.contains("plan_actions") && !text.contains("action_weight"));
+    let text = toml::to_string(&cfg).expect("toml");
+    let back: D3dConfig = toml::from_str(&text).expect("parse");
+    assert_eq!(back, cfg);
 }

@@ -65,6 +65,7 @@ proptest! {
         let (b, h, o) = (batch as i64, horizon as i64, obs as i64);
         let f = (Kind::Float, Device::Cpu);
         let batch = SequenceBatch {
+            actions: None,
             states: Tensor::rand([b, h, o], f),
             returns: Tensor::rand([b, 1], f),
             history: Tensor::randint_low(1, history as i64 + 1, [b], (Kind::Int64, Device::Cpu)),
