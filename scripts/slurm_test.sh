@@ -81,10 +81,10 @@ STARTED+=("$T/slurmctld.pid")
 slurmd
 STARTED+=("$T/slurmd.pid")
 for _ in $(seq 60); do
-    sinfo -h -o '%T' 2> /dev/null | grep -qE '^(idle|mixed|allocated)' && break
+    grep -qE '^(idle|mixed|allocated)' <<< "$(sinfo -h -o '%T' 2> /dev/null)" && break
     sleep 1
 done
-sinfo -h -o '%T' | grep -qE '^(idle|mixed|allocated)' || {
+grep -qE '^(idle|mixed|allocated)' <<< "$(sinfo -h -o '%T')" || {
     echo "slurm_test: the node did not come up" >&2
     tail -5 "$T/slurmctld.log" "$T/slurmd.log" >&2
     exit 1
@@ -160,12 +160,16 @@ wait_queue 60
 [ ! -f "long/$CELL/results.json" ] || fail "the cancelled cell finished before it was cancelled"
 step=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$state")
 # partial, or failed where the sweep process saw its trainer killed before it was killed itself;
-# sacct can report the cancelled task as running for a moment after squeue has let it go
+# sacct can report the cancelled task as running for a moment after squeue has let it go. The
+# table is read whole before grep: `grep -q` stops at its match, and under pipefail the status
+# command's SIGPIPE on its next line would fail the check.
+cell_status() { "$D3D" sweep --config long.toml --status; }
 for _ in $(seq 30); do
-    "$D3D" sweep --config long.toml --status | grep -qE "^(partial|failed) " && break
+    grep -qE "^(partial|failed) " <<< "$(cell_status)" && break
     sleep 1
 done
-"$D3D" sweep --config long.toml --status | grep -qE "^(partial|failed) " || fail "cancelled cell: $("$D3D" sweep --config long.toml --status)"
+status=$(cell_status)
+grep -qE "^(partial|failed) " <<< "$status" || fail "cancelled cell: $status"
 "$D3D" sweep --config long.toml --runner slurm > /dev/null
 wait_queue 900
 [ -f "long/$CELL/results.json" ] || fail "the resubmitted cell has no results: $(tail -3 long/$CELL/train.log)"
