@@ -115,23 +115,44 @@ fn small_transformer() -> DitConfig {
     }
 }
 
-fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone, space: PlanSpace) {
-    let h = 8i64;
+/// s_t = (0.8 sin(0.4t), 0.8 cos(0.4t), 0.5 sin(0.2t)), t = 0..h, flattened [h, 3].
+fn toy_trajectory(h: i64) -> Vec<f32> {
+    (0..h)
+        .flat_map(|t| {
+            let t = t as f32;
+            [
+                0.8 * (0.4 * t).sin(),
+                0.8 * (0.4 * t).cos(),
+                0.5 * (0.2 * t).sin(),
+            ]
+        })
+        .collect()
+}
+
+/// The tiny config the overfitting tests train: a U-Net of dim 16 without condition dropout,
+/// K = 20, lr 2e-3, the EMA copy following the weights.
+fn overfit_config(prediction: Prediction) -> D3dConfig {
     let mut cfg = tiny("Toy-v0");
     cfg.prediction = prediction;
-    cfg.plan_space = space;
     cfg.unet = UnetConfig {
         dim: 16,
         dim_mults: vec![1, 2],
         condition_dropout: 0.0,
         ..UnetConfig::default()
     };
-    cfg.backbone = backbone;
-    cfg.transformer = Some(small_transformer());
     cfg.diffusion_steps = 20;
     cfg.lr = 2e-3;
     cfg.ema_every = 1;
     cfg.ema_start = usize::MAX;
+    cfg
+}
+
+fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone, space: PlanSpace) {
+    let h = 8i64;
+    let mut cfg = overfit_config(prediction);
+    cfg.plan_space = space;
+    cfg.backbone = backbone;
+    cfg.transformer = Some(small_transformer());
     let mut meta = identity_meta(3, 1);
     if space == PlanSpace::Differences {
         // about the trajectory's own steps
@@ -142,17 +163,7 @@ fn overfit_one_trajectory(prediction: Prediction, backbone: Backbone, space: Pla
         });
     }
     let mut model = D3dModel::new(&cfg, meta, Device::Cpu).expect("model");
-    // s_t = (0.8 sin(0.4t), 0.8 cos(0.4t), 0.5 sin(0.2t)), t = 0..8
-    let traj: Vec<f32> = (0..h)
-        .flat_map(|t| {
-            let t = t as f32;
-            [
-                0.8 * (0.4 * t).sin(),
-                0.8 * (0.4 * t).cos(),
-                0.5 * (0.2 * t).sin(),
-            ]
-        })
-        .collect();
+    let traj = toy_trajectory(h);
     let x = Tensor::from_slice(&traj).reshape([1, h, 3]);
     let b = 16;
     let batch = SequenceBatch {
@@ -986,35 +997,15 @@ fn plan_actions_plans_and_acts_with_the_trajectory_actions() {
         .is_err());
 
     let h = 8i64;
-    let mut cfg = tiny("Toy-v0");
-    cfg.prediction = Prediction::X0;
+    let mut cfg = overfit_config(Prediction::X0);
     cfg.plan_actions = true;
     cfg.action_weight = 10.0;
-    cfg.unet = UnetConfig {
-        dim: 16,
-        dim_mults: vec![1, 2],
-        condition_dropout: 0.0,
-        ..UnetConfig::default()
-    };
-    cfg.diffusion_steps = 20;
     cfg.sampler.sampler = Sampler::Ddim {
         steps: 10,
         eta: 0.0,
     };
-    cfg.lr = 2e-3;
-    cfg.ema_every = 1;
-    cfg.ema_start = usize::MAX;
     let mut model = D3dModel::new(&cfg, identity_meta(3, 1), Device::Cpu).expect("model");
-    let traj: Vec<f32> = (0..h)
-        .flat_map(|t| {
-            let t = t as f32;
-            [
-                0.8 * (0.4 * t).sin(),
-                0.8 * (0.4 * t).cos(),
-                0.5 * (0.2 * t).sin(),
-            ]
-        })
-        .collect();
+    let traj = toy_trajectory(h);
     let acts: Vec<f32> = (0..h).map(|t| 0.6 * (0.5 * t as f32).cos()).collect();
     let x = Tensor::from_slice(&traj).reshape([1, h, 3]);
     let a = Tensor::from_slice(&acts).reshape([1, h, 1]);
