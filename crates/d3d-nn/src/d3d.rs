@@ -133,7 +133,7 @@ pub struct D3dConfig {
     /// Plan the actions beside the states (Diffuser's joint [s, a] rows) and act with the
     /// plan's a_t instead of f_φ(s_t, ŝ_{t+1}) (DD: false, inverse dynamics; a config without
     /// the key is false). The history inpaints states only; the planned states still serve
-    /// Algorithm 1's estimates, and f_φ still trains (for `d3d eval` of the states alone).
+    /// Algorithm 1's estimates, and f_φ still trains beside it (eq. (8) unchanged).
     /// One level, `plan_space = "states"`.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub plan_actions: bool,
