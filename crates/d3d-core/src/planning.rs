@@ -137,7 +137,7 @@ impl<P: Planner> D3dAgent<P> {
                 let m = &self.mem[*i];
                 (warm && !m.plan.is_empty()).then(|| {
                     // a planner that plans actions gets them back after each state
-                    let rows: Vec<Vec<f64>> = if m.actions.len() == m.plan.len() {
+                    let rows: Vec<Vec<f64>> = if !m.actions.is_empty() {
                         m.plan
                             .iter()
                             .zip(&m.actions)
@@ -156,17 +156,21 @@ impl<P: Planner> D3dAgent<P> {
             })
             .collect();
         let plans = self.checked_plan(&hists, &hints)?;
-        let actions = self.checked_actions(plans.len())?;
-        for (k, (i, p)) in idx.iter().zip(plans).enumerate() {
+        let mut actions = self.checked_actions(plans.len())?.map(Vec::into_iter);
+        for (i, p) in idx.iter().zip(plans) {
             let m = &mut self.mem[*i];
             m.plan = p;
             m.plan_hist = m.hist.len();
-            m.actions = actions.as_ref().map_or_else(Vec::new, |a| a[k].clone());
+            m.actions = actions
+                .as_mut()
+                .and_then(Iterator::next)
+                .unwrap_or_default();
         }
         Ok(())
     }
 
-    /// The planner's actions for its last `n` plans, if it plans them, checked for shape.
+    /// The planner's actions for its last `n` plans, if it plans them, checked for shape (H
+    /// per plan, as many as the plan's states).
     fn checked_actions(&mut self, n: usize) -> Result<Option<Vec<Vec<Vec<f32>>>>, EnvError> {
         let actions = self.planner.take_actions();
         let h = self.planner.horizon();
@@ -308,11 +312,7 @@ impl<P: Planner> Agent for D3dAgent<P> {
             });
         }
         // a planner that plans actions: each env's plan has a_t at its current position
-        if self
-            .mem
-            .iter()
-            .all(|m| !m.actions.is_empty() && m.actions.len() == m.plan.len())
-        {
+        if self.mem.iter().all(|m| !m.actions.is_empty()) {
             return Ok(self
                 .mem
                 .iter()
