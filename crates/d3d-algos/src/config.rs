@@ -192,3 +192,47 @@ macro_rules! config_file_methods {
     };
 }
 pub(crate) use config_file_methods;
+
+/// The [`crate::Algorithm`] methods of an algorithm trained online (`d3d train-online
+/// <command>`): not offline, no `d3d train`, and no config file for the sweep to compare
+/// (`why_no_file` says where its settings come from instead).
+macro_rules! online_methods {
+    ($command:literal, $why_no_file:literal) => {
+        fn offline(&self) -> bool {
+            false
+        }
+
+        fn check_config_file(&self, _env: &str, path: &std::path::Path) -> $crate::Result<()> {
+            Err($crate::AlgoError::input(format!(
+                "{}: {} {}",
+                path.display(),
+                self.name(),
+                $why_no_file
+            )))
+        }
+
+        fn run_has_config(
+            &self,
+            _env: &str,
+            _dir: &std::path::Path,
+            _choice: &$crate::algorithm::ConfigChoice,
+        ) -> $crate::Result<bool> {
+            Ok(true)
+        }
+
+        fn train(
+            &self,
+            _req: &$crate::algorithm::TrainRequest,
+            _progress: &mut dyn FnMut(&$crate::algorithm::TrainProgress),
+            _warn: &mut dyn FnMut(&str),
+        ) -> $crate::Result<$crate::algorithm::TrainSummary> {
+            Err($crate::AlgoError::input(format!(
+                "--algo {}: {} trains online; use `d3d train-online {}`",
+                $command,
+                self.name(),
+                $command
+            )))
+        }
+    };
+}
+pub(crate) use online_methods;

@@ -9,7 +9,8 @@ use std::path::Path;
 use d3d_core::Agent;
 use d3d_nn::rlrd::RlrdAgent;
 
-use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
+use crate::algorithm::{Algo, Algorithm};
+use crate::config::online_methods;
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
 use crate::{AlgoError, Context, Result};
 
@@ -27,31 +28,10 @@ impl Algorithm for Rlrd {
     fn tag(&self) -> &'static str {
         d3d_nn::rlrd::ALGO
     }
-    fn offline(&self) -> bool {
-        false
-    }
-
-    fn check_config_file(&self, _env: &str, path: &Path) -> Result<()> {
-        Err(AlgoError::input(format!(
-            "{}: RLRD trains online; give the file to `d3d train-online rlrd --config`",
-            path.display()
-        )))
-    }
-
-    fn run_has_config(&self, _env: &str, _dir: &Path, _choice: &ConfigChoice) -> Result<bool> {
-        Ok(true)
-    }
-
-    fn train(
-        &self,
-        _req: &TrainRequest,
-        _progress: &mut dyn FnMut(&TrainProgress),
-        _warn: &mut dyn FnMut(&str),
-    ) -> Result<TrainSummary> {
-        Err(AlgoError::input(
-            "--algo rlrd: RLRD trains online; use `d3d train-online rlrd`",
-        ))
-    }
+    online_methods!(
+        "rlrd",
+        "trains online; give the file to `d3d train-online rlrd --config`"
+    );
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
         opts.no_planner_options(format!("{} is an RLRD run", dir.display()))?;

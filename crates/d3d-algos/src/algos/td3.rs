@@ -5,7 +5,8 @@
 
 use std::path::Path;
 
-use crate::algorithm::{Algo, Algorithm, ConfigChoice, TrainProgress, TrainRequest, TrainSummary};
+use crate::algorithm::{Algo, Algorithm};
+use crate::config::online_methods;
 use crate::evaluate::{LoadOptions, LoadedAgent};
 use crate::{AlgoError, Context, Result};
 
@@ -23,31 +24,10 @@ impl Algorithm for Td3 {
     fn tag(&self) -> &'static str {
         d3d_nn::online::ALGO
     }
-    fn offline(&self) -> bool {
-        false
-    }
-
-    fn check_config_file(&self, _env: &str, path: &Path) -> Result<()> {
-        Err(AlgoError::input(format!(
-            "{}: TD3 takes its settings from `d3d train-online td3` flags, not a config file",
-            path.display()
-        )))
-    }
-
-    fn run_has_config(&self, _env: &str, _dir: &Path, _choice: &ConfigChoice) -> Result<bool> {
-        Ok(true)
-    }
-
-    fn train(
-        &self,
-        _req: &TrainRequest,
-        _progress: &mut dyn FnMut(&TrainProgress),
-        _warn: &mut dyn FnMut(&str),
-    ) -> Result<TrainSummary> {
-        Err(AlgoError::input(
-            "--algo td3: TD3 trains online; use `d3d train-online td3`",
-        ))
-    }
+    online_methods!(
+        "td3",
+        "takes its settings from `d3d train-online td3` flags, not a config file"
+    );
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
         opts.no_planner_options(format!("{} is a TD3 run", dir.display()))?;
