@@ -514,10 +514,36 @@ fn bad_sweep_files_exit_2_with_one_line() {
         &good.replace("algo = \"d3d\"", "algo = \"ppo\""),
         "key `algos[0].algo`: unknown variant `ppo`",
     );
-    check(
-        &good.replace(s(&data), "/nonexistent/x.hdf5"),
-        "key `tasks[0].datasets.random`: /nonexistent/x.hdf5: no such file",
+    // a missing dataset: `--dry-run` lists its cells as `no data` and names the key; running
+    // the sweep or the cell stops with one line, writing nothing
+    let gone = "key `tasks[0].datasets.random`: /nonexistent/x.hdf5: no such file";
+    let out_dir = dir.path().join("o");
+    let missing = good
+        .replace(s(&data), "/nonexistent/x.hdf5")
+        .replace("out = \"o\"", &format!("out = \"{}\"", s(&out_dir)));
+    std::fs::write(&path, missing).expect("write");
+    let dry = ok(&d3d(&["sweep", "--config", s(&path), "--dry-run"]));
+    assert!(
+        dry.contains("to do, no data") && dry.contains("Hopper-v4/random/D3D/seed0"),
+        "{dry}"
     );
+    for args in [
+        vec!["sweep", "--config", s(&path)],
+        vec![
+            "sweep",
+            "--config",
+            s(&path),
+            "--cell",
+            "Hopper-v4/random/D3D/seed0",
+        ],
+    ] {
+        let out = d3d(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+        assert!(err.contains(gone), "{args:?}: {err}");
+    }
+    assert!(!out_dir.exists(), "nothing written");
     check(
         &good.replace("[0, 0.5]", "[0, \"half\"]"),
         "key `drop_rates[1]`: invalid type: string \"half\"",

@@ -44,6 +44,13 @@ impl Cell {
         self.dir.join("results.json")
     }
 
+    /// The dataset the cell trains on, when its file is not there (`None` when it is, or when
+    /// the cell needs none).
+    pub(crate) fn missing_dataset<'a>(&self, sw: &'a Sweep) -> Option<&'a DatasetRef> {
+        let d = &sw.tasks[self.task].datasets[self.dataset?];
+        (!d.path.exists()).then_some(d)
+    }
+
     /// The drop rates the cell is evaluated at: its `train_drop` rate, else the sweep's.
     pub(crate) fn drop_rates(&self, sw: &Sweep) -> Vec<f64> {
         self.train_drop

@@ -232,8 +232,10 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     if args.jobs == Some(0) {
         anyhow::bail!("--jobs: must be at least 1");
     }
-    // `--cell` checks only its own cell's dataset (an online cell needs none)
-    let need = if args.report || args.cell.is_some() {
+    // `--cell` checks only its own cell's dataset (an online cell needs none); `--dry-run` and
+    // `--status` mark the cells whose dataset is missing
+    let lists = args.status || (args.dry_run && args.runner == RunnerKind::Local);
+    let need = if args.report || args.cell.is_some() || lists {
         Datasets::Optional
     } else {
         Datasets::Needed
@@ -309,16 +311,8 @@ fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
         );
     };
     let cell = &cells[i];
-    if let Some(d) = cell.dataset {
-        let data = &sw.tasks[cell.task].datasets[d];
-        anyhow::ensure!(
-            data.path.exists(),
-            "sweep file {}: key `tasks[{}].datasets.{}`: {}: no such file",
-            sw.file,
-            cell.task,
-            data.name,
-            data.path.display()
-        );
+    if let Some(data) = cell.missing_dataset(sw) {
+        anyhow::bail!("sweep file {}: {}", sw.file, no_data(cell, data));
     }
     std::fs::create_dir_all(&cell.dir)
         .with_context(|| format!("--cell {name}: cannot create {}", cell.dir.display()))?;
@@ -339,6 +333,16 @@ fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
             f.log.display()
         )),
     }
+}
+
+/// `key `tasks[T].datasets.NAME`: PATH: no such file`, for a cell whose dataset is missing.
+fn no_data(cell: &Cell, data: &DatasetRef) -> String {
+    format!(
+        "key `tasks[{}].datasets.{}`: {}: no such file",
+        cell.task,
+        data.name,
+        data.path.display()
+    )
 }
 
 /// Runs the cells that are not done with `runner`; returns the failed ones. Every event goes
@@ -414,6 +418,7 @@ pub(crate) fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
     let mut placeholders: Vec<&str> = Vec::new();
     let (mut n_done, mut n_partial, mut n_todo) = (0, 0, 0);
     let mut other_configs: Vec<(&str, String)> = Vec::new();
+    let mut no_data_lines: Vec<String> = Vec::new();
     for cell in cells {
         let st = status(sw, cell);
         let a = &sw.algos[cell.algo];
@@ -442,6 +447,13 @@ pub(crate) fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
         if let Some(want) = other {
             text.push_str(", other config");
             other_configs.push((cell.name.as_str(), want));
+        }
+        if let (false, Some(data)) = (matches!(st, Status::Done), cell.missing_dataset(sw)) {
+            text.push_str(", no data");
+            let line = no_data(cell, data);
+            if !no_data_lines.contains(&line) {
+                no_data_lines.push(line);
+            }
         }
         let secs = time_estimate(sw, cell, &st, &cal);
         let c = cost(sw, a.algo, a.preset);
@@ -505,6 +517,13 @@ pub(crate) fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
         );
     }
     warn_other_configs(&other_configs);
+    if !no_data_lines.is_empty() {
+        eprintln!(
+            "warning: the cells marked `no data` need datasets that are not there (the sweep \
+             will not start without them; `--cell` runs a cell that has its own): {}",
+            no_data_lines.join("; ")
+        );
+    }
 }
 
 /// The cells of [`other_config`] (name, what the sweep would train it from), one warning.

@@ -361,8 +361,10 @@ pub(crate) fn print_status(sw: &Sweep, cells: &[Cell]) {
             Some((_, n)) => *n += 1,
             None => counts.push((word, 1)),
         }
-        let detail = match (word, subs.failures.get(&c.name)) {
-            ("failed", Some(e)) => format!("  ({e})"),
+        let detail = match (word, subs.failures.get(&c.name), c.missing_dataset(sw)) {
+            ("failed", Some(e), _) => format!("  ({e})"),
+            ("done", _, _) => String::new(),
+            (_, _, Some(d)) => format!("  (no data: {})", d.path.display()),
             _ => String::new(),
         };
         println!(
