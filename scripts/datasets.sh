@@ -14,6 +14,8 @@
 # repeated for the other half; D4RL had 25 human demonstrations, we have none and use 25
 # episodes of the DAPG policy, seed 1000). The demonstrations and the BC run are kept as
 # data/<env>-demos.hdf5 and runs/bc-<env>-demos/.
+# LEVELS="cloned" (or "expert medium", ...) makes only those levels of each env, so two levels
+# of one task can be made side by side; a level the env does not have is an error.
 # THREADS=1 passes `--threads 1` to collect (beside other busy jobs; the arrays are the same).
 # NOISE=σ collects the locomotion levels with Gaussian action noise σ (a fraction of the action
 # half-range, `d3d collect --noise`) as data/<env>-<level>-noise<σ>.hdf5, rows `<level>-noise<σ>`:
@@ -37,7 +39,8 @@ if [ ${#envs[@]} -eq 0 ]; then
     for d in policies/*/; do [ -e "$d/expert.safetensors" ] && envs+=("$(basename "$d")"); done
     envs+=(AdroitHandDoor-v2 AdroitHandPen-v2 AdroitHandRelocate-v2 AdroitHandHammer-v2)
 fi
-rows=data/datasets_rows.tsv
+# this run's rows (one file per run, so runs side by side keep their own)
+rows=data/datasets_rows.$$.tsv
 : > "$rows.new"
 for env in "${envs[@]}"; do
     lower=$(echo "$env" | tr 'A-Z' 'a-z')
@@ -47,6 +50,15 @@ for env in "${envs[@]}"; do
     if [ -n "${THREADS:-}" ]; then threads=(--threads "$THREADS"); fi
     levels=(expert medium medium-expert)
     case $env in AdroitHand*) levels=(expert cloned) ;; esac
+    if [ -n "${LEVELS:-}" ]; then
+        for want in $LEVELS; do
+            case " ${levels[*]} " in
+                *" $want "*) ;;
+                *) echo "LEVELS: $env has no level \`$want\` (it has: ${levels[*]})" >&2; exit 2 ;;
+            esac
+        done
+        read -r -a levels <<< "$LEVELS"
+    fi
     # Adroit: 5000 episodes (200 steps, pen 100), and 25 of them as the demonstrations
     limit=200
     case $env in AdroitHandPen*) limit=100 ;; esac
@@ -82,7 +94,8 @@ done
 mv "$rows.new" "$rows"
 # the rows of these (env, level) pairs in the table between the markers of docs/datasets.md
 # are replaced; other rows and the rest of the file are kept
-python3 - "$rows" <<'PY'
+# (under a lock: runs side by side update the table one at a time)
+flock data/.datasets.lock python3 - "$rows" <<'PY'
 import json, sys
 rows = [l.rstrip("\n").split("\t") for l in open(sys.argv[1]) if l.strip()]
 table = ["| env | level | transitions | episodes | return mean ± std | normalized | success | collect time | command |",
@@ -119,3 +132,4 @@ table = table[:2] + sorted(kept + table[2:], key=lambda l: key(l)[0])
 open("docs/datasets.md", "w").write(head + begin + "\n" + "\n".join(table) + "\n" + end + tail)
 print("\n".join(table))
 PY
+rm -f "$rows"
