@@ -2,6 +2,8 @@
 //! algorithm and preset), calibrated by the phases the sweep log holds, and the memory a cell
 //! may start with.
 
+use std::path::Path;
+
 use d3d_algos::Algo;
 use d3d_nn::bc::BcConfig;
 use d3d_nn::cql::CqlConfig;
@@ -45,21 +47,23 @@ pub(crate) fn cost(sw: &Sweep, algo: Algo, preset: Option<Preset>) -> Cost {
 }
 
 /// Training steps of a cell's run in all (DeFog: the masked phase + fine-tuning): the run's
-/// config.toml (`train_steps` + `finetune_steps`), else the preset's (`Preset::config`,
-/// `DtConfig::preset`, ...), with the algo's `steps` in place of `train_steps`.
+/// config.toml (`train_steps` + `finetune_steps`), else the algo's `configs` file for the
+/// task, else the preset's (`Preset::config`, `DtConfig::preset`, ...), with the algo's
+/// `steps` in place of `train_steps`.
 pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
     let a = &sw.algos[cell.algo];
-    let from_run = std::fs::read_to_string(cell.run_dir().join("config.toml"))
-        .ok()
-        .and_then(|t| toml::from_str::<toml::Table>(&t).ok())
-        .and_then(|t| {
-            let n = |k: &str| {
-                t.get(k)
-                    .and_then(toml::Value::as_integer)
-                    .map(|v| v as usize)
-            };
-            Some((n("train_steps")?, n("finetune_steps").unwrap_or(0)))
-        });
+    let steps_of = |path: &Path| {
+        let t = std::fs::read_to_string(path).ok()?;
+        let t = toml::from_str::<toml::Table>(&t).ok()?;
+        let n = |k: &str| {
+            t.get(k)
+                .and_then(toml::Value::as_integer)
+                .map(|v| v as usize)
+        };
+        Some((n("train_steps")?, n("finetune_steps").unwrap_or(0)))
+    };
+    let from_run = steps_of(&cell.run_dir().join("config.toml"))
+        .or_else(|| a.config_for(&sw.tasks[cell.task].env).and_then(steps_of));
     let env = &sw.tasks[cell.task].env;
     let preset = a.preset.unwrap_or(Preset::Cpu);
     let (train, finetune) = from_run.unwrap_or_else(|| match a.algo {

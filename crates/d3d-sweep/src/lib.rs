@@ -874,6 +874,42 @@ mod tests {
         );
     }
 
+    /// A cell without a run yet takes its length from the algo's `configs` file for its task
+    /// (not the preset's), and a run's own config.toml wins once there is one.
+    #[test]
+    fn target_steps_read_the_configs_file_before_the_preset() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let data = dir.path().join("d.hdf5");
+        std::fs::write(&data, b"x").expect("write");
+        let shipped =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../sweeps/walker2d-d3d-cpu.toml");
+        let text = std::fs::read_to_string(shipped).expect("read config");
+        assert!(text.contains("train_steps = 150000"));
+        assert_ne!(Preset::Cpu.config("Walker2d-v4").train_steps, 1234);
+        let config = dir.path().join("c.toml");
+        std::fs::write(
+            &config,
+            text.replace("train_steps = 150000", "train_steps = 1234"),
+        )
+        .expect("write");
+        let sweep_text = format!(
+            "out = \"{o}\"\ndrop_rates = [0]\nseeds = [0]\nepisodes = 1\n\
+             [[tasks]]\nenv = \"Walker2d-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
+             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"cpu\"\n\
+             configs = {{ \"Walker2d-v4\" = \"{c}\" }}\n",
+            o = dir.path().join("o").display(),
+            d = data.display(),
+            c = config.display()
+        );
+        let sw = parse(&write(dir.path(), &sweep_text), Datasets::Needed).expect("parse");
+        let cells = cells(&sw);
+        assert_eq!(estimate::target_steps(&sw, &cells[0]), 1234);
+        let run = cells[0].run_dir();
+        std::fs::create_dir_all(&run).expect("mkdir");
+        std::fs::write(run.join("config.toml"), "train_steps = 77\n").expect("write");
+        assert_eq!(estimate::target_steps(&sw, &cells[0]), 77);
+    }
+
     /// The estimate's factors come only from phases logged whole by one `d3d sweep` (lines
     /// with a `sweep_id` pair within that id; for lines without one a new `sweep` event drops
     /// what was open; a resumed train start counts only with its `from_step`), as measured ÷
