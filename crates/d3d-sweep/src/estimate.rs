@@ -62,9 +62,9 @@ pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
         };
         Some((n("train_steps")?, n("finetune_steps").unwrap_or(0)))
     };
-    let from_run = steps_of(&cell.run_dir().join("config.toml"))
-        .or_else(|| a.config_for(&sw.tasks[cell.task].env).and_then(steps_of));
     let env = &sw.tasks[cell.task].env;
+    let from_run = steps_of(&cell.run_dir().join("config.toml"))
+        .or_else(|| a.config_for(env).and_then(steps_of));
     let preset = a.preset.unwrap_or(Preset::Cpu);
     let (train, finetune) = from_run.unwrap_or_else(|| match a.algo {
         Algo::D3d => (preset.config(env).train_steps, 0),
