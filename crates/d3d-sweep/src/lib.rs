@@ -879,23 +879,14 @@ mod tests {
     #[test]
     fn target_steps_read_the_configs_file_before_the_preset() {
         let dir = tempfile::tempdir().expect("tmp");
-        let data = dir.path().join("d.hdf5");
-        std::fs::write(&data, b"x").expect("write");
-        let shipped =
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../sweeps/walker2d-d3d-cpu.toml");
-        let text = std::fs::read_to_string(shipped).expect("read config");
-        assert!(text.contains("train_steps = 150000"));
-        assert_ne!(Preset::Cpu.config("Walker2d-v4").train_steps, 1234);
-        let config = dir.path().join("c.toml");
-        std::fs::write(
-            &config,
-            text.replace("train_steps = 150000", "train_steps = 1234"),
-        )
-        .expect("write");
+        let (data, config, mut x0) = dataset_and_x0_walker_config(dir.path());
+        assert_ne!(x0.train_steps, 1234);
+        x0.train_steps = 1234;
+        std::fs::write(&config, toml::to_string(&x0).expect("toml")).expect("write");
         let sweep_text = format!(
             "out = \"{o}\"\ndrop_rates = [0]\nseeds = [0]\nepisodes = 1\n\
              [[tasks]]\nenv = \"Walker2d-v4\"\ndatasets = {{ a = \"{d}\" }}\n\
-             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"cpu\"\n\
+             [[algos]]\nlabel = \"D3D\"\nalgo = \"d3d\"\npreset = \"tiny\"\n\
              configs = {{ \"Walker2d-v4\" = \"{c}\" }}\n",
             o = dir.path().join("o").display(),
             d = data.display(),
