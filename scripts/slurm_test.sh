@@ -6,7 +6,8 @@
 #   1. runs sweeps/smoke.toml with the local runner and through `--runner slurm` (one array
 #      task per cell), and checks that the two tables are the same;
 #   2. submits a longer training cell, cancels its array task (`scancel`) after its first
-#      checkpoint, resubmits, and checks that the cell resumed from that checkpoint (its
+#      checkpoint (its SIGTERM stops the trainer at a checkpoint of that step: a `stopped`
+#      event), resubmits, and checks that the cell resumed from that checkpoint (its
 #      training's start event in sweep.jsonl) and ends with results;
 #   3. bad input: --runner slurm with no sbatch on PATH, a partition Slurm rejects, a --cell
 #      not in the sweep: one line, exit 2, nothing submitted.
@@ -176,10 +177,14 @@ wait_queue 900
 python3 - "$step" long/sweep.jsonl <<'PY' || fail "the resubmitted cell did not resume"
 import json, sys
 saved = int(sys.argv[1])
-starts = [e for e in map(json.loads, open(sys.argv[2])) if e.get("event") == "start" and e.get("phase") == "train"]
+events = list(map(json.loads, open(sys.argv[2])))
+starts = [e for e in events if e.get("event") == "start" and e.get("phase") == "train"]
 last = starts[-1]
 assert last["resume"] and last.get("from_step", 0) >= saved > 0, (saved, last)
-print(f"slurm_test: 2. resumed from step {last['from_step']} (checkpoint at {saved} when cancelled)")
+# scancel's SIGTERM stops the trainer at a checkpoint of its own step: logged as stopped
+stopped = [e for e in events if e.get("event") == "stopped"]
+assert stopped and stopped[0]["phase"] == "train", stopped
+print(f"slurm_test: 2. stopped by scancel at step {saved}, resumed from step {last['from_step']}")
 PY
 
 # --- 3. bad input ----------------------------------------------------------------------------

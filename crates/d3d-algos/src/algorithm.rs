@@ -2,6 +2,7 @@
 //! run folder, an agent from a run folder), the requests it is given, and [`Algo`], the names
 //! of the algorithms d3d has. Which implementation an `Algo` is lives in [`crate::registry`].
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_core::{Dataset, EnvSpec};
@@ -136,12 +137,15 @@ pub trait Algorithm: Sync {
     /// Whether the run in `dir` has the config a new run would get from `choice` on `env`
     /// (compared after parsing, so keys left to their defaults match).
     fn run_has_config(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<bool>;
+    /// The steps a training into `dir` runs to, resumed where `dir` holds a run, as `train`
+    /// (or `train-online`) would take `choice` on `env`: what the sweep's estimates count.
+    fn train_steps(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<usize>;
     /// Trains into `req.out` (resuming its last checkpoint when asked), reporting progress
     /// and warnings (e.g. about the dataset) as it goes.
     fn train(
         &self,
         req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress),
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
         warn: &mut dyn FnMut(&str),
     ) -> Result<TrainSummary>;
     /// The agent of the run in `dir`, ready for [`crate::evaluate()`].

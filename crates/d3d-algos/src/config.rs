@@ -19,6 +19,8 @@ pub trait RunConfig: DeserializeOwned + serde::Serialize {
     fn seed(&self) -> u64;
     fn set_seed(&mut self, seed: u64);
     fn set_steps(&mut self, steps: usize);
+    /// Every step the config trains (DT and DeFog: the masked phase and the fine-tuning).
+    fn total_steps(&self) -> usize;
     /// The preset's config for `env`, for the algorithm of `tag` (DT and DeFog share a type).
     fn from_preset(preset: Preset, env: &str, tag: &str) -> Self;
     /// The saved config of a run folder.
@@ -85,6 +87,26 @@ pub fn same_config<C: RunConfig>(
     let want = new_config::<C>(tag, env, choice)?;
     let value = |c: &C| toml::Value::try_from(c).map_err(AlgoError::input);
     Ok(value(&run)? == value(&want)?)
+}
+
+/// The steps a training into `dir` with `choice` runs to, resumed where `dir` holds a run (as
+/// the sweep trains a cell): the run's own config with `choice.steps`, else [`new_config`]'s.
+pub fn train_steps<C: RunConfig>(
+    tag: &str,
+    env: &str,
+    dir: &Path,
+    choice: &ConfigChoice,
+) -> Result<usize> {
+    let cfg = if dir.join(d3d_nn::d3d::CONFIG_FILE).is_file() {
+        let mut cfg = C::read_run(dir)?;
+        if let Some(s) = choice.steps {
+            cfg.set_steps(s);
+        }
+        cfg
+    } else {
+        new_config::<C>(tag, env, choice)?
+    };
+    Ok(cfg.total_steps())
 }
 
 /// The config a training run uses: the run's own on resume (checked against the preset and
@@ -160,6 +182,9 @@ macro_rules! plain_run_config {
         impl $crate::config::RunConfig for $cfg {
             const WHAT: &'static str = $what;
             $crate::config::run_config_fields!();
+            fn total_steps(&self) -> usize {
+                self.train_steps
+            }
             fn from_preset(preset: d3d_nn::Preset, env: &str, _tag: &str) -> Self {
                 ($preset)(preset, env)
             }
@@ -188,6 +213,15 @@ macro_rules! config_file_methods {
             choice: &$crate::algorithm::ConfigChoice,
         ) -> $crate::Result<bool> {
             $crate::config::same_config::<$cfg>(self.tag(), env, dir, choice)
+        }
+
+        fn train_steps(
+            &self,
+            env: &str,
+            dir: &std::path::Path,
+            choice: &$crate::algorithm::ConfigChoice,
+        ) -> $crate::Result<usize> {
+            $crate::config::train_steps::<$cfg>(self.tag(), env, dir, choice)
         }
     };
 }
@@ -223,7 +257,9 @@ macro_rules! online_methods {
         fn train(
             &self,
             _req: &$crate::algorithm::TrainRequest,
-            _progress: &mut dyn FnMut(&$crate::algorithm::TrainProgress),
+            _progress: &mut dyn FnMut(
+                &$crate::algorithm::TrainProgress,
+            ) -> std::ops::ControlFlow<()>,
             _warn: &mut dyn FnMut(&str),
         ) -> $crate::Result<$crate::algorithm::TrainSummary> {
             Err($crate::AlgoError::input(format!(

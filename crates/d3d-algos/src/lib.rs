@@ -57,6 +57,16 @@ impl AlgoError {
     pub fn input(message: impl std::fmt::Display) -> Self {
         Self::Input(message.to_string())
     }
+
+    /// A training run its progress callback stopped ([`d3d_nn::training::TrainError::Interrupted`]),
+    /// under any context.
+    pub fn is_interrupted(&self) -> bool {
+        match self {
+            Self::Train(d3d_nn::training::TrainError::Interrupted { .. }) => true,
+            Self::Context { error, .. } => error.is_interrupted(),
+            _ => false,
+        }
+    }
 }
 
 /// FNV-1a's 64-bit offset basis: where [`fnv1a`] starts.

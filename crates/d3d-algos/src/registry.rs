@@ -6,6 +6,7 @@
 //! A run folder's `config.toml` names its algorithm in its `algo` key; [`algo_of`] reads it,
 //! and recognises the folders written before the key existed from their other keys, here only.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_core::Dataset;
@@ -55,7 +56,7 @@ impl std::fmt::Display for Algo {
 pub fn train(
     algo: Algo,
     req: &TrainRequest,
-    progress: &mut dyn FnMut(&TrainProgress),
+    progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
     warn: &mut dyn FnMut(&str),
 ) -> Result<TrainSummary> {
     check_folder_algo(req.out, algo, "--out", &format!("--algo {}", algo.name()))?;
@@ -280,6 +281,58 @@ mod tests {
             assert_eq!(a.get().algo(), a);
         }
         assert_eq!(Algo::from_tag("ppo"), None);
+    }
+
+    /// `train_steps` is the length training takes: the preset's (DT and DeFog with their
+    /// fine-tuning), `steps` in place of the masked phase's, a resumed run's own config.
+    #[test]
+    fn train_steps_are_the_lengths_training_takes() {
+        use d3d_nn::Preset;
+        let env = "Hopper-v4";
+        let dir = tempfile::tempdir().expect("tempdir");
+        let fresh = dir.path().join("none");
+        let choice = |steps| ConfigChoice {
+            preset: Some(Preset::Tiny),
+            file: None,
+            steps,
+            seed: Some(0),
+        };
+        let steps = |a: Algo, dir: &Path, n: Option<usize>| {
+            a.get().train_steps(env, dir, &choice(n)).expect("steps")
+        };
+        let defog = d3d_nn::dt::DtConfig::preset(Preset::Tiny, env, true);
+        assert!(defog.finetune_steps > 0);
+        let expected = [
+            (Algo::D3d, Preset::Tiny.config(env).train_steps, 0),
+            (Algo::Defog, defog.train_steps, defog.finetune_steps),
+            (
+                Algo::Bc,
+                d3d_nn::bc::BcConfig::preset(Preset::Tiny, env).train_steps,
+                0,
+            ),
+            (
+                Algo::Cql,
+                d3d_nn::cql::CqlConfig::preset(Preset::Tiny, env).train_steps,
+                0,
+            ),
+        ];
+        for (a, train, finetune) in expected {
+            assert_eq!(steps(a, &fresh, None), train + finetune, "{a:?}");
+            assert_eq!(steps(a, &fresh, Some(7)), 7 + finetune, "{a:?}");
+        }
+        let rlrd = d3d_nn::rlrd::RlrdRunConfig::preset(Preset::Tiny, env, 0.0).steps;
+        assert_eq!(steps(Algo::Rlrd, &fresh, None), rlrd);
+        assert_eq!(steps(Algo::Rlrd, &fresh, Some(9)), 9);
+        assert_eq!(
+            steps(Algo::Td3, &fresh, None),
+            d3d_nn::online::DEFAULT_STEPS
+        );
+        // a run's own config decides once there is one
+        let mut own = Preset::Tiny.config(env);
+        own.train_steps = 77;
+        let run = folder(&d3d_nn::run::tagged_toml("d3d", &own).expect("toml"));
+        assert_eq!(steps(Algo::D3d, run.path(), None), 77);
+        assert_eq!(steps(Algo::D3d, run.path(), Some(99)), 99);
     }
 
     fn folder(config: &str) -> tempfile::TempDir {

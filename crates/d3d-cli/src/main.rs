@@ -16,9 +16,11 @@ mod sweep;
 mod train;
 mod train_online;
 
+use std::ops::ControlFlow;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use d3d_core::stop::{exit_code, Interrupted, StopSignal};
 
 /// d3d: decision-making under random frame dropping (RDMDP), after the D3D paper.
 ///
@@ -105,10 +107,47 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Interrupted>().is_some() => {
+            eprintln!("d3d: {}", d3d_sweep::one_line(&e));
+            ExitCode::from(
+                e.downcast_ref::<Interrupted>()
+                    .map_or(1, |i| exit_code(i.signal)),
+            )
+        }
         Err(e) => {
             eprintln!("d3d: error: {}", d3d_sweep::one_line(&e));
             ExitCode::from(2)
         }
+    }
+}
+
+/// A training callback's answer: stop once a signal asked to.
+pub(crate) fn stop_flow(stop: &StopSignal) -> ControlFlow<()> {
+    match stop.requested() {
+        Some(_) => ControlFlow::Break(()),
+        None => ControlFlow::Continue(()),
+    }
+}
+
+/// A training error as [`Interrupted`] (exit code 128 + the signal) where a signal stopped
+/// the run, else as it is.
+pub(crate) fn interrupted_or(e: impl Into<anyhow::Error>, stop: &StopSignal) -> anyhow::Error {
+    let e: anyhow::Error = e.into();
+    let stopped = e.chain().any(|c| {
+        c.downcast_ref::<d3d_algos::AlgoError>()
+            .is_some_and(|a| a.is_interrupted())
+            || matches!(
+                c.downcast_ref::<d3d_nn::training::TrainError>(),
+                Some(d3d_nn::training::TrainError::Interrupted { .. })
+            )
+    });
+    match stop.requested() {
+        Some(signal) if stopped => Interrupted {
+            signal,
+            message: d3d_sweep::one_line(&e),
+        }
+        .into(),
+        _ => e,
     }
 }
 

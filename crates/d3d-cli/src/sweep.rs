@@ -6,8 +6,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use d3d_core::stop::StopSignal;
 use d3d_sweep::slurm::SlurmOptions;
 use d3d_sweep::{RunnerKind, SweepOptions};
 
@@ -88,6 +89,14 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         "--partition, --time, --cpus-per-task, --mem, --gpus, --account and --extra go with \
          --runner slurm"
     );
+    // only a sweep that runs cells here stops them on a signal; the others end at once on one
+    let runs_here = !(args.dry_run || args.report || args.status)
+        && (runner == RunnerKind::Local || args.cell.is_some());
+    let stop = if runs_here {
+        StopSignal::install().context("cannot install the signal handlers")?
+    } else {
+        StopSignal::new()
+    };
     d3d_sweep::run(&SweepOptions {
         config: args.config.clone(),
         dry_run: args.dry_run,
@@ -97,5 +106,6 @@ pub fn run(args: &SweepArgs) -> Result<()> {
         slurm,
         cell: args.cell.clone(),
         status: args.status,
+        stop,
     })
 }

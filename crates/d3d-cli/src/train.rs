@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use d3d_algos::registry::{ConfigChoice, TrainDrop, TrainRequest};
 use d3d_algos::Algo;
+use d3d_core::stop::StopSignal;
 use d3d_mujoco::EnvOptions;
 use d3d_nn::Preset;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -117,7 +118,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         ))?
         .progress_chars("=> "),
     );
-    let summary = d3d_algos::registry::train(
+    let stop = StopSignal::install().context("cannot install the signal handlers")?;
+    let result = d3d_algos::registry::train(
         a.algo,
         &req,
         &mut |p| {
@@ -126,10 +128,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             if let Some(m) = &p.message {
                 bar.set_message(m.clone());
             }
+            crate::stop_flow(&stop)
         },
         &mut |w| bar.suspend(|| eprintln!("warning: {w}")),
-    )?;
+    );
     bar.finish_and_clear();
+    let summary = result.map_err(|e| crate::interrupted_or(e, &stop))?;
     println!("{}", summary.line);
     Ok(())
 }

@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use d3d_core::stop::StopSignal;
 use d3d_core::MetaValue;
 use d3d_mujoco::EnvOptions;
 use d3d_nn::online::{check_replay_complete, export_replay, train_td3, OnlineConfig};
@@ -30,7 +31,7 @@ pub struct Td3Args {
     #[arg(long)]
     env: String,
     /// Total environment steps.
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(long, default_value_t = d3d_nn::online::DEFAULT_STEPS)]
     steps: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -128,15 +129,18 @@ fn td3(a: &Td3Args) -> Result<()> {
     );
     let make = || d3d_mujoco::make(&a.env, &opts);
     let env_id = a.env.clone();
+    let stop = StopSignal::install().context("cannot install the signal handlers")?;
     let records = train_td3(&cfg, &a.out, a.resume, device, &command, &make, &mut |p| {
         bar.set_position(p.step as u64);
         if p.step.is_multiple_of(1000) {
             let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
             bar.set_message(format!("{env_id} eval {eval}"));
         }
+        crate::stop_flow(&stop)
     })
-    .with_context(|| format!("--out {}", a.out.display()))?;
+    .with_context(|| format!("--out {}", a.out.display()));
     bar.finish_and_clear();
+    let records = records.map_err(|e| crate::interrupted_or(e, &stop))?;
     println!(
         "{} TD3 seed {}: {} checkpoints in {}",
         a.env,
@@ -402,15 +406,18 @@ fn rlrd(a: &RlrdArgs) -> Result<()> {
     );
     let make = || d3d_mujoco::make(&a.env, &opts);
     let env_id = a.env.clone();
+    let stop = StopSignal::install().context("cannot install the signal handlers")?;
     let records = d3d_nn::rlrd::train_rlrd(&cfg, &a.out, a.resume, device, &make, &mut |p| {
         bar.set_position(p.step as u64);
         if p.step.is_multiple_of(1000) {
             let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
             bar.set_message(format!("{env_id} eval {eval}"));
         }
+        crate::stop_flow(&stop)
     })
-    .with_context(|| format!("--out {}", a.out.display()))?;
+    .with_context(|| format!("--out {}", a.out.display()));
     bar.finish_and_clear();
+    let records = records.map_err(|e| crate::interrupted_or(e, &stop))?;
     let d = &cfg.delays;
     println!(
         "{} RLRD seed {} ({}): {} checkpoints in {}",

@@ -17,6 +17,7 @@ pub mod fsx;
 pub mod planning;
 pub mod scores;
 pub mod sequence;
+pub mod stop;
 
 pub use dataset::{Array, ArrayData, Dataset, DatasetError, DatasetStats, Episode, MetaValue};
 pub use drop::{

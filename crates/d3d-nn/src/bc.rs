@@ -30,7 +30,7 @@ use crate::checkpoint;
 use crate::d3d::Preset;
 use crate::policy::{read_meta, write_meta, PolicyMeta};
 use crate::run::RunFolder;
-use crate::training::{run_err, uniform_rows, TrainError};
+use crate::training::{run_err, uniform_rows, ControlFlow, TrainError};
 use crate::NnError;
 
 /// The `algo` tag of a BC run folder's `config.toml`.
@@ -220,7 +220,7 @@ pub fn train_bc(
     dir: &Path,
     resume: bool,
     device: Device,
-    on_progress: &mut dyn FnMut(&BcProgress),
+    on_progress: &mut dyn FnMut(&BcProgress) -> ControlFlow<()>,
 ) -> Result<BcModel, TrainError> {
     cfg.validate()?;
     if ds.is_empty() || ds.obs_dim != meta.obs_dim || ds.act_dim != meta.act_dim {
@@ -285,14 +285,18 @@ pub fn train_bc(
             (sum, n_sum) = (0.0, 0);
             t_log = Instant::now();
         }
-        if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
+        let checkpointed = step.is_multiple_of(cfg.checkpoint_every.max(1)) || last;
+        if checkpointed {
             run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
-        on_progress(&BcProgress {
+        let flow = on_progress(&BcProgress {
             step,
             total: cfg.train_steps,
             loss,
         });
+        if flow.is_break() && !last {
+            return Err(run.interrupt(step, checkpointed, &rng, |stage| model.save(stage)));
+        }
     }
     Ok(model)
 }

@@ -39,7 +39,7 @@ use crate::checkpoint;
 use crate::mlp::Mlp;
 use crate::policy::{write_meta, PolicyMeta};
 use crate::run::RunFolder;
-use crate::training::{run_err, soft_update, step_seed, uniform_rows, TrainError};
+use crate::training::{run_err, soft_update, step_seed, uniform_rows, ControlFlow, TrainError};
 use crate::{NnError, Preset};
 
 /// The `algo` tag of a CQL run folder's `config.toml`.
@@ -811,7 +811,7 @@ pub fn train_cql(
     dir: &Path,
     resume: bool,
     device: Device,
-    on_progress: &mut dyn FnMut(&CqlProgress),
+    on_progress: &mut dyn FnMut(&CqlProgress) -> ControlFlow<()>,
 ) -> Result<CqlModel, TrainError> {
     cfg.validate()?;
     if ds.is_empty() || ds.obs_dim != meta.obs_dim || ds.act_dim != meta.act_dim {
@@ -873,14 +873,18 @@ pub fn train_cql(
             sum = CqlSums::default();
             t_log = Instant::now();
         }
-        if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
+        let checkpointed = step.is_multiple_of(cfg.checkpoint_every.max(1)) || last;
+        if checkpointed {
             run.checkpoint(step, &rng, |stage| model.save(stage, &meta))?;
         }
-        on_progress(&CqlProgress {
+        let flow = on_progress(&CqlProgress {
             step,
             total: cfg.train_steps,
             losses: l,
         });
+        if flow.is_break() && !last {
+            return Err(run.interrupt(step, checkpointed, &rng, |stage| model.save(stage, &meta)));
+        }
     }
     Ok(model)
 }

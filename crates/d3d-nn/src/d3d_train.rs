@@ -17,7 +17,7 @@ use tch::Device;
 
 use crate::d3d::{read_config, D3dConfig, D3dModel, Losses, TrainData, CONFIG_FILE};
 use crate::run::RunFolder;
-use crate::training::{run_err, TrainError};
+use crate::training::{run_err, ControlFlow, TrainError};
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -41,7 +41,7 @@ pub fn train_d3d(
     dir: &Path,
     resume: bool,
     device: Device,
-    on_progress: &mut dyn FnMut(&TrainProgress),
+    on_progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
 ) -> Result<D3dModel, TrainError> {
     cfg.validate()?;
     let run = RunFolder::create(dir, CONFIG_FILE)?;
@@ -112,10 +112,13 @@ pub fn train_d3d(
             n_sum = 0;
             t_log = Instant::now();
         }
-        if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
+        let checkpointed = step.is_multiple_of(cfg.checkpoint_every.max(1)) || last;
+        if checkpointed {
             run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
-        on_progress(&progress);
+        if on_progress(&progress).is_break() && !last {
+            return Err(run.interrupt(step, checkpointed, &rng, |stage| model.save(stage)));
+        }
     }
     Ok(model)
 }

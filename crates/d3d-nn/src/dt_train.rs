@@ -19,7 +19,7 @@ use tch::Device;
 
 use crate::dt::{DtConfig, DtData, DtModel, CONFIG_FILE};
 use crate::run::RunFolder;
-use crate::training::{run_err, TrainError};
+use crate::training::{run_err, ControlFlow, TrainError};
 
 /// What the progress callback sees after every step.
 #[derive(Debug, Clone, Default)]
@@ -54,7 +54,7 @@ pub fn train_dt(
     dir: &Path,
     resume: bool,
     device: Device,
-    on_progress: &mut dyn FnMut(&DtProgress),
+    on_progress: &mut dyn FnMut(&DtProgress) -> ControlFlow<()>,
 ) -> Result<DtModel, TrainError> {
     cfg.validate()?;
     let run = RunFolder::create(dir, CONFIG_FILE)?;
@@ -145,10 +145,13 @@ pub fn train_dt(
             n_sum = 0;
             t_log = Instant::now();
         }
-        if step.is_multiple_of(cfg.checkpoint_every.max(1)) || last {
+        let checkpointed = step.is_multiple_of(cfg.checkpoint_every.max(1)) || last;
+        if checkpointed {
             run.checkpoint(step, &rng, |stage| model.save(stage))?;
         }
-        on_progress(&progress);
+        if on_progress(&progress).is_break() && !last {
+            return Err(run.interrupt(step, checkpointed, &rng, |stage| model.save(stage)));
+        }
     }
     Ok(model)
 }

@@ -33,12 +33,16 @@ use tch::Device;
 use crate::policy::{write_meta, PolicyMeta};
 use crate::replay::ReplayBuffer;
 use crate::td3::{rng, Td3, Td3Config, Td3Losses};
+use crate::training::ControlFlow;
 pub use crate::training::TrainError;
 pub(crate) use crate::training::{append_jsonl, run_err, truncate_jsonl, write_atomic};
 use crate::NnError;
 
 /// The `algo` tag of a TD3 run folder's `config.toml`.
 pub const ALGO: &str = "td3";
+
+/// `d3d train-online td3`'s steps when none are given (sfujim/TD3's 1M).
+pub const DEFAULT_STEPS: usize = 1_000_000;
 
 /// Everything that defines an online run (saved as `config.toml`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -163,7 +167,7 @@ pub fn train_td3<E: Env>(
     device: Device,
     command: &str,
     make_env: &dyn Fn() -> Result<E, EnvError>,
-    on_progress: &mut dyn FnMut(&Progress),
+    on_progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<Vec<CheckpointRecord>, TrainError> {
     let state_dir = dir.join("state");
     std::fs::create_dir_all(&state_dir).map_err(|e| run_err(&state_dir, e))?;
@@ -402,7 +406,13 @@ pub fn train_td3<E: Env>(
         progress.step = step;
         progress.last_eval = last_eval;
         progress.critic_loss = Some(losses.critic);
-        on_progress(&progress);
+        // an online run checkpoints with its evaluations only: it stops where it is
+        if on_progress(&progress).is_break() && step < cfg.steps {
+            return Err(TrainError::Interrupted {
+                step,
+                checkpoint: records.last().map(|r| r.step),
+            });
+        }
     }
     Ok(records)
 }

@@ -42,7 +42,9 @@ use crate::adam::Adam;
 /// The checkpoint records of a run folder are TD3's ([`crate::online`]).
 pub use crate::online::{read_checkpoints, CheckpointRecord};
 pub use crate::training::TrainError;
-use crate::training::{append_jsonl, run_err, soft_update, truncate_jsonl, write_atomic};
+use crate::training::{
+    append_jsonl, run_err, soft_update, truncate_jsonl, write_atomic, ControlFlow,
+};
 use crate::NnError;
 
 /// The `algo` tag of an RLRD run folder's `config.toml`.
@@ -1028,7 +1030,7 @@ pub fn train_rlrd<E: Env>(
     resume: bool,
     device: Device,
     make_env: &dyn Fn() -> Result<E, EnvError>,
-    on_progress: &mut dyn FnMut(&Progress),
+    on_progress: &mut dyn FnMut(&Progress) -> ControlFlow<()>,
 ) -> Result<Vec<CheckpointRecord>, TrainError> {
     cfg.validate()?;
     let state_dir = dir.join("state");
@@ -1208,11 +1210,18 @@ pub fn train_rlrd<E: Env>(
                 })?;
             }
         }
-        on_progress(&Progress {
+        let flow = on_progress(&Progress {
             step,
             total: cfg.steps,
             last_eval,
         });
+        // an online run checkpoints with its evaluations only: it stops where it is
+        if flow.is_break() && step < cfg.steps {
+            return Err(TrainError::Interrupted {
+                step,
+                checkpoint: records.last().map(|r| r.step),
+            });
+        }
     }
     Ok(records)
 }

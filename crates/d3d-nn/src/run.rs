@@ -169,6 +169,27 @@ impl RunFolder {
             write_atomic(&stage.join(STATE_FILE), &text)
         })
     }
+
+    /// A run its progress callback stopped after `step`: the checkpoint of that step (unless
+    /// `saved`, it was just written), then [`TrainError::Interrupted`]. Resuming it repeats
+    /// the uninterrupted run, as from any checkpoint.
+    pub fn interrupt(
+        &self,
+        step: usize,
+        saved: bool,
+        rng: &ChaCha8Rng,
+        save: impl FnOnce(&Path) -> Result<(), crate::NnError>,
+    ) -> TrainError {
+        if !saved {
+            if let Err(e) = self.checkpoint(step, rng, save) {
+                return e;
+            }
+        }
+        TrainError::Interrupted {
+            step,
+            checkpoint: Some(step),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -19,7 +19,31 @@ pub enum TrainError {
     Env(#[from] EnvError),
     #[error("{path}: {message}")]
     Run { path: String, message: String },
+    /// The progress callback asked the run to stop (a signal; Ctrl-C) after step `step`;
+    /// `checkpoint`: the step of the last checkpoint, which `--resume` goes on from.
+    #[error("{}", interrupted_text(*step, *checkpoint))]
+    Interrupted {
+        step: usize,
+        checkpoint: Option<usize>,
+    },
 }
+
+fn interrupted_text(step: usize, checkpoint: Option<usize>) -> String {
+    match checkpoint {
+        Some(c) if c == step => {
+            format!("interrupted at step {step}, checkpoint saved there (`--resume` goes on)")
+        }
+        Some(c) => format!(
+            "interrupted at step {step}; the last checkpoint is at step {c} (`--resume` goes \
+             on from it)"
+        ),
+        None => format!("interrupted at step {step}, before the first checkpoint"),
+    }
+}
+
+/// What a progress callback returns after a step: go on, or stop the run (checkpointed where
+/// the algorithm can, then [`TrainError::Interrupted`]).
+pub use std::ops::ControlFlow;
 
 pub(crate) fn run_err(path: &Path, message: impl std::fmt::Display) -> TrainError {
     TrainError::Run {

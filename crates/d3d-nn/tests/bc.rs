@@ -4,10 +4,13 @@
 //! trained model's actions, and a checkpoint at the end of training is what `dataset_loss`
 //! measures. (Resuming bit-exactly is tested through the CLI, bc_cli.rs, one process per run.)
 
+use std::ops::ControlFlow;
+
 use d3d_core::Dataset;
 use d3d_nn::bc::{dataset_loss, train_bc, BcConfig, POLICY_FILE};
 use d3d_nn::d3d::Preset;
 use d3d_nn::policy::{ActorPolicy, PolicyMeta};
+use d3d_nn::training::TrainError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
@@ -74,7 +77,10 @@ fn bc_clones_a_known_policy() {
         dir.path(),
         false,
         Device::Cpu,
-        &mut |p| losses.push(p.loss),
+        &mut |p| {
+            losses.push(p.loss);
+            ControlFlow::Continue(())
+        },
     )
     .expect("train");
     assert_eq!(model.step(), 1500);
@@ -105,4 +111,68 @@ fn bc_clones_a_known_policy() {
     }
     let lines = std::fs::read_to_string(dir.path().join("metrics.jsonl")).expect("metrics");
     assert_eq!(lines.lines().count(), 15);
+}
+
+/// A run its progress callback stops between checkpoints (a signal, in the CLI) saves one
+/// where it stopped, and resuming it repeats the uninterrupted run.
+#[test]
+fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
+    tch::set_num_threads(1);
+    let ds = dataset();
+    let cfg = BcConfig {
+        train_steps: 60,
+        log_every: 10,
+        checkpoint_every: 20,
+        ..BcConfig::preset(Preset::Tiny, "Toy-v0")
+    };
+    let (full, cut) = (
+        tempfile::tempdir().expect("tmp"),
+        tempfile::tempdir().expect("tmp"),
+    );
+    let go_on = &mut |_: &d3d_nn::bc::BcProgress| ControlFlow::Continue(());
+    train_bc(&cfg, meta(), &ds, full.path(), false, Device::Cpu, go_on).expect("train");
+    let e = train_bc(
+        &cfg,
+        meta(),
+        &ds,
+        cut.path(),
+        false,
+        Device::Cpu,
+        &mut |p| {
+            if p.step == 33 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+    .err()
+    .expect("stopped");
+    assert!(
+        matches!(
+            e,
+            TrainError::Interrupted {
+                step: 33,
+                checkpoint: Some(33)
+            }
+        ),
+        "{e}"
+    );
+    // the checkpoint is the stop's own, not the one before it
+    let state = d3d_nn::checkpoint::file(cut.path(), "state.json");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
+    assert_eq!(state["step"], 33);
+    assert!(e.to_string().contains("checkpoint saved there"), "{e}");
+    let m = train_bc(&cfg, meta(), &ds, cut.path(), true, Device::Cpu, go_on).expect("resume");
+    assert_eq!(m.step(), 60);
+    let read = |d: &std::path::Path| {
+        let mut v = tch::Tensor::read_safetensors(d.join(POLICY_FILE)).expect("read");
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    for ((na, ta), (nb, tb)) in read(full.path()).iter().zip(&read(cut.path())) {
+        assert_eq!(na, nb);
+        assert!(ta.equal(tb), "{na} differs after the stop and resume");
+    }
 }

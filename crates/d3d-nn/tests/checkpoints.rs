@@ -2,6 +2,7 @@
 //! checkpoint's writing resumes into the uninterrupted run, from the new checkpoint when it had
 //! committed and from the previous one when it had not; temp files a kill left are removed.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_core::Dataset;
@@ -45,7 +46,7 @@ fn train(dir: &Path, steps: usize, resume: bool) {
         dir,
         resume,
         Device::Cpu,
-        &mut |_| {},
+        &mut |_| ControlFlow::Continue(()),
     )
     .expect("train");
 }
@@ -174,4 +175,44 @@ fn recover_keeps_what_is_not_its_own() {
             "notes.tmp".into()
         ]
     );
+}
+
+/// A run its progress callback stops between checkpoints (a signal, in the CLI) saves one
+/// where it stopped, and resuming it repeats the uninterrupted run.
+#[test]
+fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_run() {
+    tch::set_num_threads(1);
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (full, cut) = (tmp.path().join("full"), tmp.path().join("cut"));
+    train(&full, 30, false);
+    let e = train_d3d(
+        &config(30),
+        &dataset(),
+        &cut,
+        false,
+        Device::Cpu,
+        &mut |p| {
+            if p.step == 15 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+    .err()
+    .expect("stopped");
+    assert!(
+        matches!(
+            e,
+            d3d_nn::training::TrainError::Interrupted {
+                step: 15,
+                checkpoint: Some(15)
+            }
+        ),
+        "{e}"
+    );
+    let loaded = d3d_nn::d3d::D3dModel::load(&cut, Device::Cpu, true).expect("load");
+    assert_eq!(loaded.step(), 15);
+    train(&cut, 30, true);
+    assert_same_weights(&full, &cut);
 }

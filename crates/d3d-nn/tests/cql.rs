@@ -6,6 +6,7 @@
 //! problem with a known best action CQL's policy finds it.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Mutex, MutexGuard, PoisonError};
@@ -13,6 +14,7 @@ use std::sync::{Mutex, MutexGuard, PoisonError};
 use d3d_core::Dataset;
 use d3d_nn::cql::{train_cql, CqlBatch, CqlConfig, CqlModel, CqlNoise, POLICY_FILE};
 use d3d_nn::policy::{ActorPolicy, PolicyMeta};
+use d3d_nn::training::TrainError;
 use d3d_nn::Preset;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -254,7 +256,7 @@ fn a_resumed_run_repeats_the_uninterrupted_one() {
         tempfile::tempdir().expect("tmp"),
         tempfile::tempdir().expect("tmp"),
     );
-    let none = &mut |_: &d3d_nn::cql::CqlProgress| {};
+    let none = &mut |_: &d3d_nn::cql::CqlProgress| ControlFlow::Continue(());
     train_cql(
         &tiny(300),
         meta(2, 2),
@@ -323,7 +325,10 @@ fn cql_finds_the_best_action_of_a_one_step_problem() {
         dir.path(),
         false,
         Device::Cpu,
-        &mut |p| last = Some(p.losses),
+        &mut |p| {
+            last = Some(p.losses);
+            ControlFlow::Continue(())
+        },
     )
     .expect("train");
     println!("last losses {last:?}");
@@ -356,4 +361,71 @@ fn cql_finds_the_best_action_of_a_one_step_problem() {
     }
     println!("actions {acts:?} for {states:?}: max error {err:.3}");
     assert!(err < 0.25, "max |a − a*| = {err}");
+}
+
+/// A run its progress callback stops between checkpoints (a signal, in the CLI) saves one
+/// where it stopped, and resuming it repeats the uninterrupted run.
+#[test]
+fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
+    let _g = setup();
+    let ds = bandit(500);
+    let (a, b) = (
+        tempfile::tempdir().expect("tmp"),
+        tempfile::tempdir().expect("tmp"),
+    );
+    let none = &mut |_: &d3d_nn::cql::CqlProgress| ControlFlow::Continue(());
+    train_cql(
+        &tiny(300),
+        meta(2, 2),
+        &ds,
+        a.path(),
+        false,
+        Device::Cpu,
+        none,
+    )
+    .expect("train");
+    let e = train_cql(
+        &tiny(300),
+        meta(2, 2),
+        &ds,
+        b.path(),
+        false,
+        Device::Cpu,
+        &mut |p| {
+            if p.step == 137 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+    .err()
+    .expect("stopped");
+    assert!(
+        matches!(
+            e,
+            TrainError::Interrupted {
+                step: 137,
+                checkpoint: Some(137)
+            }
+        ),
+        "{e}"
+    );
+    // the checkpoint is the stop's own, not the one before it
+    let state = d3d_nn::checkpoint::file(b.path(), "state.json");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
+    assert_eq!(state["step"], 137);
+    let m = train_cql(
+        &tiny(300),
+        meta(2, 2),
+        &ds,
+        b.path(),
+        true,
+        Device::Cpu,
+        none,
+    )
+    .expect("resume");
+    assert_eq!(m.step(), 300);
+    assert_eq!(policy_weights(a.path()), policy_weights(b.path()));
 }

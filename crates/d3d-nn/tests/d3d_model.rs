@@ -8,6 +8,7 @@
 //! - `bench_cpu_preset` (ignored; `cargo test --release -p d3d-nn --test d3d_model -- --ignored
 //!   --nocapture`) times one decision and one train step of the `cpu` preset at Hopper's dims.
 
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use d3d_core::planning::Planner;
@@ -354,7 +355,10 @@ fn planner_keeps_the_history_and_save_load_round_trips() {
     let dir = tempfile::tempdir().expect("tmp");
     let mut cfg = tiny("Toy-v0");
     cfg.train_steps = 10;
-    let model = train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {}).expect("train");
+    let model = train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("train");
     for f in [
         "config.toml",
         "metrics.jsonl",
@@ -487,7 +491,10 @@ fn differences_plan_space_fits_round_trips_and_validates() {
 
     // trained, saved, loaded: the statistics come back and plans keep the history exactly
     let dir = tempfile::tempdir().expect("tmp");
-    train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {}).expect("train");
+    train_d3d(&cfg, &ds, dir.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("train");
     let text = std::fs::read_to_string(dir.path().join("config.toml")).expect("config");
     assert!(text.contains("plan_space = \"differences\""), "{text}");
     let loaded = D3dModel::load(dir.path(), Device::Cpu, false).expect("load");
@@ -560,16 +567,28 @@ fn resumed_training_equals_the_uninterrupted_run() {
     let mut cfg = tiny("Toy-v0");
     cfg.train_steps = 30;
     let full = tempfile::tempdir().expect("tmp");
-    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {}).expect("full");
+    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("full");
     let part = tempfile::tempdir().expect("tmp");
     let mut first = cfg.clone();
     first.train_steps = 20;
-    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).expect("first");
+    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("first");
     // a second start without resume is refused
-    assert!(train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).is_err());
+    assert!(
+        train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .is_err()
+    );
     let mut steps = Vec::new();
     train_d3d(&cfg, &ds, part.path(), true, Device::Cpu, &mut |p| {
-        steps.push(p.step)
+        steps.push(p.step);
+        ControlFlow::Continue(())
     })
     .expect("resume");
     assert_eq!(steps, (21..=30).collect::<Vec<_>>());
@@ -587,7 +606,12 @@ fn resumed_training_equals_the_uninterrupted_run() {
     // a run of another seed is refused on resume
     let mut other = cfg.clone();
     other.seed = 7;
-    assert!(train_d3d(&other, &ds, part.path(), true, Device::Cpu, &mut |_| {}).is_err());
+    assert!(
+        train_d3d(&other, &ds, part.path(), true, Device::Cpu, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .is_err()
+    );
 }
 
 #[test]
@@ -807,14 +831,23 @@ fn two_level_planner_resumes_and_validates() {
     cfg.train_steps = 20;
     cfg.sampler.warm_start = Some(WarmStartConfig { k0: 3, steps: 2 });
     let full = tempfile::tempdir().expect("tmp");
-    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {}).expect("full");
+    train_d3d(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("full");
     let metrics = std::fs::read_to_string(full.path().join("metrics.jsonl")).expect("metrics");
     assert!(metrics.contains("loss/coarse"), "{metrics}");
     let part = tempfile::tempdir().expect("tmp");
     let mut first = cfg.clone();
     first.train_steps = 10;
-    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {}).expect("first");
-    train_d3d(&cfg, &ds, part.path(), true, Device::Cpu, &mut |_| {}).expect("resume");
+    train_d3d(&first, &ds, part.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("first");
+    train_d3d(&cfg, &ds, part.path(), true, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("resume");
     let read = |d: &std::path::Path| {
         let mut v = Tensor::read_safetensors(d.join("model.safetensors")).expect("read");
         v.sort_by(|a, b| a.0.cmp(&b.0));

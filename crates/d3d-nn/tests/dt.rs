@@ -8,6 +8,7 @@
 //! - the batched agent under drops: return-to-go falls only by delivered rewards, spans count
 //!   dropped frames, actions have the action dims and lie in [−1, 1].
 
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use d3d_core::{Agent, Dataset};
@@ -426,7 +427,10 @@ fn resumed_training_repeats_the_uninterrupted_run() {
         ..DtConfig::tiny().with_defog()
     };
     let full = tempfile::tempdir().expect("tmp");
-    let whole = train_dt(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {}).expect("run");
+    let whole = train_dt(&cfg, &ds, full.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("run");
     assert_eq!(whole.step(), 60);
     assert!(whole.meta.finetuning);
 
@@ -437,13 +441,21 @@ fn resumed_training_repeats_the_uninterrupted_run() {
         ..cfg.clone()
     };
     // the first leg stops at 30 without fine-tuning (finetune_steps 0) ...
-    let first = train_dt(&short, &ds, cut.path(), false, Device::Cpu, &mut |_| {}).expect("leg");
+    let first = train_dt(&short, &ds, cut.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("leg");
     assert_eq!(first.step(), 30);
     assert!(!first.meta.finetuning);
     // ... and a fresh start in the same folder is refused
-    let again = train_dt(&short, &ds, cut.path(), false, Device::Cpu, &mut |_| {});
+    let again = train_dt(&short, &ds, cut.path(), false, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    });
     assert!(again.is_err(), "a second fresh run in the same folder");
-    let resumed = train_dt(&cfg, &ds, cut.path(), true, Device::Cpu, &mut |_| {}).expect("resume");
+    let resumed = train_dt(&cfg, &ds, cut.path(), true, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("resume");
     assert_eq!(resumed.step(), 60);
     for (name, a) in whole.net().var_store().variables() {
         let b = &resumed.net().var_store().variables()[&name];
@@ -463,9 +475,11 @@ fn resumed_training_repeats_the_uninterrupted_run() {
         train_steps: 50,
         ..cfg.clone()
     };
-    let e = train_dt(&more, &ds, cut.path(), true, Device::Cpu, &mut |_| {})
-        .err()
-        .expect("masked steps changed while fine-tuning");
+    let e = train_dt(&more, &ds, cut.path(), true, Device::Cpu, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .err()
+    .expect("masked steps changed while fine-tuning");
     assert!(e.to_string().contains("fine-tuning already"), "{e}");
 }
 
@@ -529,5 +543,55 @@ fn bench_reference_sizes() {
             train * 1e3,
             decide * 1e3
         );
+    }
+}
+
+/// A run its progress callback stops between checkpoints (here in the fine-tuning phase)
+/// saves one where it stopped, and resuming it repeats the uninterrupted run.
+#[test]
+fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
+    let _g = setup();
+    let ds = toy_dataset();
+    let cfg = DtConfig {
+        train_steps: 40,
+        finetune_steps: 20,
+        checkpoint_every: 10,
+        log_every: 10,
+        dropout: 0.1,
+        ..DtConfig::tiny().with_defog()
+    };
+    let go_on = &mut |_: &d3d_nn::dt_train::DtProgress| ControlFlow::Continue(());
+    let full = tempfile::tempdir().expect("tmp");
+    let whole = train_dt(&cfg, &ds, full.path(), false, Device::Cpu, go_on).expect("run");
+    let cut = tempfile::tempdir().expect("tmp");
+    let e = train_dt(&cfg, &ds, cut.path(), false, Device::Cpu, &mut |p| {
+        if p.step == 45 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    })
+    .err()
+    .expect("stopped");
+    assert!(
+        matches!(
+            e,
+            d3d_nn::training::TrainError::Interrupted {
+                step: 45,
+                checkpoint: Some(45)
+            }
+        ),
+        "{e}"
+    );
+    // the checkpoint is the stop's own, not the one before it
+    let state = d3d_nn::checkpoint::file(cut.path(), "state.json");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
+    assert_eq!(state["step"], 45);
+    let resumed = train_dt(&cfg, &ds, cut.path(), true, Device::Cpu, go_on).expect("resume");
+    assert_eq!(resumed.step(), 60);
+    for (name, a) in whole.net().var_store().variables() {
+        let b = &resumed.net().var_store().variables()[&name];
+        assert!(a.equal(b), "{name} differs after the stop and resume");
     }
 }

@@ -187,6 +187,18 @@ pub(crate) enum Status {
 /// gives the cell now (its `configs` file, `preset` or `steps` changed since): what the sweep
 /// would train it from, for a warning. The cell keeps its results; the sweep does not delete
 /// a run to retrain it.
+/// What a cell's training is asked for, as `d3d train` gets it from the sweep's flags: the
+/// algo's preset, its `configs` file for the task, its `steps`, the cell's seed.
+pub(crate) fn config_choice<'a>(sw: &'a Sweep, cell: &Cell) -> ConfigChoice<'a> {
+    let a = &sw.algos[cell.algo];
+    ConfigChoice {
+        preset: a.preset,
+        file: a.config_for(&sw.tasks[cell.task].env),
+        steps: a.steps,
+        seed: cell.seed,
+    }
+}
+
 pub(crate) fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
     let dir = cell.run_dir();
     if !cell.trains(sw) || !dir.join("config.toml").is_file() {
@@ -194,14 +206,11 @@ pub(crate) fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
     }
     let a = &sw.algos[cell.algo];
     let env = &sw.tasks[cell.task].env;
-    let (preset, seed) = (a.preset?, cell.seed?);
-    let config = a.config_for(env);
-    let choice = ConfigChoice {
-        preset: Some(preset),
-        file: config,
-        steps: a.steps,
-        seed: Some(seed),
+    let (Some(preset), Some(_)) = (a.preset, cell.seed) else {
+        return None;
     };
+    let config = a.config_for(env);
+    let choice = config_choice(sw, cell);
     match a.algo.get().run_has_config(env, &dir, &choice) {
         Ok(false) => Some(match config {
             Some(p) => p.display().to_string(),

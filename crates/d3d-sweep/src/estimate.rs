@@ -5,9 +5,6 @@
 use std::path::Path;
 
 use d3d_algos::Algo;
-use d3d_nn::bc::BcConfig;
-use d3d_nn::cql::CqlConfig;
-use d3d_nn::dt::DtConfig;
 use d3d_nn::Preset;
 
 use crate::cells::*;
@@ -46,41 +43,19 @@ pub(crate) fn cost(sw: &Sweep, algo: Algo, preset: Option<Preset>) -> Cost {
         })
 }
 
-/// Training steps of a cell's run in all (DeFog: the masked phase + fine-tuning): the run's
-/// config.toml (`train_steps` + `finetune_steps`), else the algo's `configs` file for the
-/// task, else the preset's (`Preset::config`, `DtConfig::preset`, ...), with the algo's
-/// `steps` in place of `train_steps`.
+/// Training steps of a cell's run in all (DeFog: the masked phase + fine-tuning), as its
+/// training will take them: the algorithm's own answer ([`d3d_algos::Algorithm::train_steps`]:
+/// the run's config.toml where the cell has a run, else the algo's `configs` file for the
+/// task or its preset, with the algo's `steps`). A run whose config cannot be read counts as
+/// a new one (its training will report the error).
 pub(crate) fn target_steps(sw: &Sweep, cell: &Cell) -> usize {
     let a = &sw.algos[cell.algo];
-    let steps_of = |path: &Path| {
-        let t = std::fs::read_to_string(path).ok()?;
-        let t = toml::from_str::<toml::Table>(&t).ok()?;
-        let n = |k: &str| {
-            t.get(k)
-                .and_then(toml::Value::as_integer)
-                .map(|v| v as usize)
-        };
-        Some((n("train_steps")?, n("finetune_steps").unwrap_or(0)))
-    };
     let env = &sw.tasks[cell.task].env;
-    let from_run = steps_of(&cell.run_dir().join("config.toml"))
-        .or_else(|| a.config_for(env).and_then(steps_of));
-    let preset = a.preset.unwrap_or(Preset::Cpu);
-    let (train, finetune) = from_run.unwrap_or_else(|| match a.algo {
-        Algo::D3d => (preset.config(env).train_steps, 0),
-        Algo::Dt | Algo::Defog => {
-            let c = DtConfig::preset(preset, env, a.algo == Algo::Defog);
-            (c.train_steps, c.finetune_steps)
-        }
-        Algo::Bc => (BcConfig::preset(preset, env).train_steps, 0),
-        Algo::Cql => (CqlConfig::preset(preset, env).train_steps, 0),
-        Algo::Rlrd => (
-            d3d_nn::rlrd::RlrdRunConfig::preset(preset, env, 0.0).steps,
-            0,
-        ),
-        Algo::Td3 => (0, 0),
-    });
-    a.steps.unwrap_or(train) + finetune
+    let choice = config_choice(sw, cell);
+    let algo = a.algo.get();
+    algo.train_steps(env, &cell.run_dir(), &choice)
+        .or_else(|_| algo.train_steps(env, Path::new(""), &choice))
+        .unwrap_or(0)
 }
 
 /// The table's seconds for `steps` training steps of a cell (one child process).
@@ -204,7 +179,7 @@ impl Calibration {
                         }
                     }
                 }
-                Event::Failed { .. } => {
+                Event::Failed { .. } | Event::Stopped { .. } => {
                     train_open.remove(name);
                     eval_open.remove(name);
                 }

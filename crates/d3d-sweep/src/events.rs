@@ -78,6 +78,12 @@ pub enum Event {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         log: Option<String>,
     },
+    /// A cell's phase a signal stopped (a training keeps a checkpoint to go on from).
+    Stopped {
+        phase: Phase,
+        #[serde(default)]
+        seconds: f64,
+    },
     /// The next cell waits until its memory estimate fits beside the running ones.
     WaitMemory {
         #[serde(default)]
@@ -95,10 +101,12 @@ pub enum Event {
         #[serde(default)]
         cells: Vec<String>,
     },
-    /// The sweep process ends.
+    /// The sweep process ends (`stopped`: by a signal, with cells left to run).
     End {
         #[serde(default)]
         failed: usize,
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        stopped: bool,
     },
 }
 

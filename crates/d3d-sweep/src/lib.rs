@@ -178,6 +178,7 @@ pub mod spec;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
+use d3d_core::stop::{Interrupted, StopSignal};
 
 use crate::cells::*;
 use crate::estimate::*;
@@ -206,6 +207,9 @@ pub struct SweepOptions {
     pub cell: Option<String>,
     /// Show each cell's status (on disk, and in Slurm where submitted); run nothing.
     pub status: bool,
+    /// Set by a signal (the CLI installs the handlers): the running cells stop at a
+    /// checkpoint, no new ones start, and the sweep ends with [`d3d_core::stop::Interrupted`].
+    pub stop: StopSignal,
 }
 
 /// `--runner`: the cells as children of this process, or as a Slurm job array.
@@ -243,7 +247,7 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     let sw = parse(&args.config, need)?;
     let cells = cells(&sw);
     if let Some(name) = &args.cell {
-        return run_one(&sw, &cells, name);
+        return run_one(&sw, &cells, name, &args.stop);
     }
     if args.status {
         crate::slurm::print_status(&sw, &cells);
@@ -264,7 +268,8 @@ pub fn run(args: &SweepOptions) -> Result<()> {
     let failures = if args.report {
         Vec::new()
     } else {
-        run_cells(&sw, &cells, &mut LocalRunner::new(jobs)?)?
+        let mut runner = LocalRunner::new(jobs, args.stop.clone())?;
+        run_cells(&sw, &cells, &mut runner, &args.stop)?
     };
     let report = report(&sw, &cells)?;
     println!(
@@ -303,7 +308,7 @@ pub fn run(args: &SweepOptions) -> Result<()> {
 /// would, in the foreground, holding the cell's folder rather than the whole `out`, so the
 /// array tasks of one sweep run side by side. A done cell is skipped. Only the cell's own
 /// dataset must exist (none for a td3 or rlrd cell).
-fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
+fn run_one(sw: &Sweep, cells: &[Cell], name: &str, stop: &StopSignal) -> Result<()> {
     let Some(i) = cells.iter().position(|c| c.name == name) else {
         anyhow::bail!(
             "--cell {name}: not a cell of sweep file {} (`--dry-run` lists them)",
@@ -323,7 +328,10 @@ fn run_one(sw: &Sweep, cells: &[Cell], name: &str) -> Result<()> {
         println!("skip {name} (done: {})", cell.results().display());
         return log.log(Some(name), Event::Skip);
     }
-    let failures = LocalRunner::new(1)?.run(sw, cells, &[i], &mut log)?;
+    let failures = LocalRunner::new(1, stop.clone())?.run(sw, cells, &[i], &mut log)?;
+    if let Some(signal) = stop.requested() {
+        return Err(stopped(signal, &format!("--cell {name}")));
+    }
     match failures.first() {
         None => Ok(()),
         Some(f) => Err(anyhow!(
@@ -347,7 +355,12 @@ fn no_data(cell: &Cell, data: &DatasetRef) -> String {
 
 /// Runs the cells that are not done with `runner`; returns the failed ones. Every event goes
 /// to `<out>/sweep.jsonl`.
-fn run_cells(sw: &Sweep, cells: &[Cell], runner: &mut dyn CellRunner) -> Result<Vec<Failure>> {
+fn run_cells(
+    sw: &Sweep,
+    cells: &[Cell],
+    runner: &mut dyn CellRunner,
+    stop: &StopSignal,
+) -> Result<Vec<Failure>> {
     std::fs::create_dir_all(&sw.out).with_context(|| {
         format!(
             "sweep file {}: key `out`: cannot create {}",
@@ -399,9 +412,26 @@ fn run_cells(sw: &Sweep, cells: &[Cell], runner: &mut dyn CellRunner) -> Result<
         None,
         Event::End {
             failed: failures.len(),
+            stopped: stop.requested().is_some(),
         },
     )?;
+    if let Some(signal) = stop.requested() {
+        return Err(stopped(signal, &format!("sweep file {}", sw.file)));
+    }
     Ok(failures)
+}
+
+/// The error of a sweep (or `--cell`, `what`) a signal stopped: its running cells stopped at
+/// their checkpoints, and the same command goes on from them.
+fn stopped(signal: i32, what: &str) -> anyhow::Error {
+    Interrupted {
+        signal,
+        message: format!(
+            "{what}: the running cells stopped at their checkpoints; run the same command \
+             again to go on"
+        ),
+    }
+    .into()
 }
 
 pub(crate) fn dry_run(sw: &Sweep, cells: &[Cell], jobs: usize) {
@@ -897,7 +927,10 @@ mod tests {
         assert_eq!(estimate::target_steps(&sw, &cells[0]), 1234);
         let run = cells[0].run_dir();
         std::fs::create_dir_all(&run).expect("mkdir");
-        std::fs::write(run.join("config.toml"), "train_steps = 77\n").expect("write");
+        let mut own = x0.clone();
+        own.train_steps = 77;
+        let text = d3d_nn::run::tagged_toml("d3d", &own).expect("toml");
+        std::fs::write(run.join("config.toml"), text).expect("write");
         assert_eq!(estimate::target_steps(&sw, &cells[0]), 77);
     }
 

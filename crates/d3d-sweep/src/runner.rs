@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use d3d_algos::Algo;
+use d3d_core::stop::{signal_name, StopSignal};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cells::*;
@@ -97,6 +98,19 @@ pub(crate) fn spawn(exe: &Path, args: &[OsString], log: &Path) -> Result<Child> 
     die_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("cannot start {}", exe.display()))
+}
+
+/// Asks `child` to stop (SIGTERM); one that has exited already is left alone.
+fn terminate(child: &Child) {
+    #[cfg(unix)]
+    if let Ok(pid) = libc::pid_t::try_from(child.id()) {
+        // SAFETY: kill(2) with a valid signal; the child is not reaped yet, so its pid is ours
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = child;
 }
 
 pub(crate) fn csv<T: Display>(xs: &[T]) -> String {
@@ -254,17 +268,21 @@ pub trait CellRunner {
 /// Runs each cell's phases as child processes of the `d3d` binary `exe` (one core each:
 /// `--threads 1`, `RAYON_NUM_THREADS=1`), `jobs` cells at once, a cell starting only when its
 /// memory estimate fits in what the machine has available beside the running ones.
+/// Once `stop` is set, it starts nothing more and asks its running children to stop (SIGTERM:
+/// a training saves a checkpoint where it is and exits).
 pub struct LocalRunner {
     pub exe: PathBuf,
     pub jobs: usize,
+    pub stop: StopSignal,
 }
 
 impl LocalRunner {
     /// This very binary, `jobs` at once.
-    pub fn new(jobs: usize) -> Result<Self> {
+    pub fn new(jobs: usize, stop: StopSignal) -> Result<Self> {
         Ok(Self {
             exe: self_exe()?,
             jobs,
+            stop,
         })
     }
 }
@@ -281,15 +299,16 @@ impl CellRunner for LocalRunner {
         todo: &[usize],
         log: &mut EventLog,
     ) -> Result<Vec<Failure>> {
-        run_local(&self.exe, self.jobs, sw, cells, todo, log)
+        run_local(&self.exe, self.jobs, &self.stop, sw, cells, todo, log)
     }
 }
 
 /// [`LocalRunner`]'s scheduling loop: reap finished children (a train phase is followed by its
-/// eval), then start cells while slots and memory allow.
+/// eval), then start cells while slots and memory allow; once `stop` is set, only reap.
 fn run_local(
     exe: &Path,
     jobs: usize,
+    stop: &StopSignal,
     sw: &Sweep,
     cells: &[Cell],
     todo: &[usize],
@@ -307,7 +326,29 @@ fn run_local(
     let mut running: Vec<Running> = Vec::new();
     let mut failures: Vec<Failure> = Vec::new();
     let mut waiting_for: Option<usize> = None;
+    let mut stopping = false;
     loop {
+        if let (false, Some(sig)) = (stopping, stop.requested()) {
+            stopping = true;
+            pending.clear();
+            // SIGTERM, not the signal itself: a second SIGINT makes a child exit at once,
+            // and a Ctrl-C at a terminal has sent them the first already
+            for r in &running {
+                terminate(&r.child);
+            }
+            bar.suspend(|| {
+                println!(
+                    "{}: stopping {} at {} (a second Ctrl-C exits at once)",
+                    signal_name(sig),
+                    count(running.len(), "running cell"),
+                    if running.len() == 1 {
+                        "its checkpoint"
+                    } else {
+                        "their checkpoints"
+                    }
+                )
+            });
+        }
         // reap the children that ended
         let mut i = 0;
         while i < running.len() {
@@ -338,6 +379,23 @@ fn run_local(
                     },
                 )
             };
+            if stopping && !(exit.success() && r.phase == Phase::Eval) {
+                let line = last_error_line(&log_path);
+                let why = if line.starts_with("d3d:") {
+                    line
+                } else {
+                    exit_text(exit)
+                };
+                bar.suspend(|| println!("stopped {} ({}): {why}", cell.name, r.phase));
+                log.log(
+                    Some(&cell.name),
+                    Event::Stopped {
+                        phase: r.phase,
+                        seconds: secs,
+                    },
+                )?;
+                continue;
+            }
             if !exit.success() {
                 let error = format!("{}: {}", exit_text(exit), last_error_line(&log_path));
                 failed(error, log, &mut failures)?;

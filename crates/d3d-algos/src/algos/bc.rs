@@ -3,6 +3,7 @@
 //! for `d3d eval --policy` / `d3d collect --policy`; evaluated, it sees the last received
 //! observation at a dropped frame. Network and training: d3d-nn's `bc`.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_nn::bc::{train_bc, BcConfig};
@@ -35,7 +36,7 @@ impl Algorithm for Bc {
     fn train(
         &self,
         req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress),
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
         _warn: &mut dyn FnMut(&str),
     ) -> Result<TrainSummary> {
         let cfg: BcConfig =
@@ -55,7 +56,7 @@ impl Algorithm for Bc {
                     step: p.step,
                     total: p.total,
                     message,
-                });
+                })
             },
         )
         .context_with(|| format!("--out {}", req.out.display()))?;

@@ -4,6 +4,7 @@
 //! evaluated, it sees the last received observation at a dropped frame. Networks, update and
 //! training: d3d-nn's `cql`.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_nn::cql::{train_cql, CqlConfig};
@@ -41,7 +42,7 @@ impl Algorithm for Cql {
     fn train(
         &self,
         req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress),
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
         _warn: &mut dyn FnMut(&str),
     ) -> Result<TrainSummary> {
         let cfg: CqlConfig =
@@ -70,7 +71,7 @@ impl Algorithm for Cql {
                     step: p.step,
                     total: p.total,
                     message,
-                });
+                })
             },
         )
         .context_with(|| format!("--out {}", req.out.display()))?;

@@ -4,6 +4,7 @@
 //! `d3d` and `d3d_train`; Algorithm 1: d3d-core's `planning`.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_core::planning::{D3dAgent, Planner};
@@ -46,7 +47,7 @@ impl Algorithm for D3d {
     fn train(
         &self,
         req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress),
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
         warn: &mut dyn FnMut(&str),
     ) -> Result<TrainSummary> {
         let cfg: D3dConfig =
@@ -74,7 +75,7 @@ impl Algorithm for D3d {
                     step: p.step,
                     total: p.total,
                     message,
-                });
+                })
             },
         )
         .context_with(|| format!("--out {}", req.out.display()))?;

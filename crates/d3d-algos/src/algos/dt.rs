@@ -5,6 +5,7 @@
 //! delivered. Networks and training: d3d-nn's `dt` and `dt_train`.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use d3d_core::Agent;
@@ -27,6 +28,9 @@ pub static DEFOG: Dt = Dt { defog: true };
 impl RunConfig for DtConfig {
     const WHAT: &'static str = "DT/DeFog";
     run_config_fields!();
+    fn total_steps(&self) -> usize {
+        self.train_steps + self.finetune_steps
+    }
     fn from_preset(preset: Preset, env: &str, tag: &str) -> Self {
         DtConfig::preset(preset, env, tag == d3d_nn::dt::ALGO_DEFOG)
     }
@@ -76,7 +80,7 @@ impl Algorithm for Dt {
     fn train(
         &self,
         req: &TrainRequest,
-        progress: &mut dyn FnMut(&TrainProgress),
+        progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
         _warn: &mut dyn FnMut(&str),
     ) -> Result<TrainSummary> {
         let cfg: DtConfig =
@@ -97,7 +101,7 @@ impl Algorithm for Dt {
                     step: p.step,
                     total: p.total,
                     message,
-                });
+                })
             },
         )
         .context_with(|| format!("--out {}", req.out.display()))?;

@@ -9,7 +9,7 @@ use std::path::Path;
 use d3d_core::Agent;
 use d3d_nn::rlrd::RlrdAgent;
 
-use crate::algorithm::{Algo, Algorithm};
+use crate::algorithm::{Algo, Algorithm, ConfigChoice};
 use crate::config::online_methods;
 use crate::evaluate::{EnvRule, EvalAgent, LoadOptions, LoadedAgent};
 use crate::{AlgoError, Context, Result};
@@ -32,6 +32,20 @@ impl Algorithm for Rlrd {
         "rlrd",
         "trains online; give the file to `d3d train-online rlrd --config`"
     );
+
+    /// `--steps`, else the run's own (resumed), else the preset's.
+    fn train_steps(&self, env: &str, dir: &Path, choice: &ConfigChoice) -> Result<usize> {
+        if let Some(s) = choice.steps {
+            return Ok(s);
+        }
+        if dir.join("config.toml").is_file() {
+            let cfg = d3d_nn::rlrd::read_config(dir)
+                .context_with(|| format!("--out {}", dir.display()))?;
+            return Ok(cfg.steps);
+        }
+        let preset = choice.preset.unwrap_or(d3d_nn::Preset::Cpu);
+        Ok(d3d_nn::rlrd::RlrdRunConfig::preset(preset, env, 0.0).steps)
+    }
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
         opts.no_planner_options(format!("{} is an RLRD run", dir.display()))?;

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use crate::algorithm::{Algo, Algorithm};
+use crate::algorithm::{Algo, Algorithm, ConfigChoice};
 use crate::config::online_methods;
 use crate::evaluate::{LoadOptions, LoadedAgent};
 use crate::{AlgoError, Context, Result};
@@ -28,6 +28,11 @@ impl Algorithm for Td3 {
         "td3",
         "takes its settings from `d3d train-online td3` flags, not a config file"
     );
+
+    /// `--steps`, resumed or not (`train-online td3` takes no other source).
+    fn train_steps(&self, _env: &str, _dir: &Path, choice: &ConfigChoice) -> Result<usize> {
+        Ok(choice.steps.unwrap_or(d3d_nn::online::DEFAULT_STEPS))
+    }
 
     fn load_agent(&self, dir: &Path, opts: &LoadOptions) -> Result<LoadedAgent> {
         opts.no_planner_options(format!("{} is a TD3 run", dir.display()))?;
