@@ -109,6 +109,65 @@ pub fn train(
     a.train(&masked_req, progress, warn)
 }
 
+/// An offline training from files: what `d3d train` and Python's `d3d.train` ask for.
+pub struct TrainJob<'a> {
+    pub algo: Algo,
+    /// Gymnasium ID (Ant-v4: its observation layout follows the dataset's dims).
+    pub env: &'a str,
+    /// A D4RL HDF5 file or a Minari dataset folder.
+    pub dataset: &'a Path,
+    pub out: &'a Path,
+    pub resume: bool,
+    pub config: ConfigChoice<'a>,
+    pub device: tch::Device,
+    /// How the run was started, for its files.
+    pub command: String,
+    pub train_drop: Option<TrainDrop>,
+}
+
+/// Reads `job`'s dataset, checks it against its task and [`train`]s.
+pub fn train_job(
+    job: &TrainJob,
+    progress: &mut dyn FnMut(&TrainProgress) -> ControlFlow<()>,
+    warn: &mut dyn FnMut(&str),
+) -> Result<TrainSummary> {
+    if let Some(s) = job.config.steps {
+        crate::ensure!(s > 0, "--steps: must be at least 1");
+    }
+    let flag = || format!("--dataset {}", job.dataset.display());
+    let (ds, _) = d3d_data::read_any(job.dataset)
+        .map_err(|e| AlgoError::input(format!("{}: {e}", flag())))?;
+    let defaults = d3d_mujoco::EnvOptions::default();
+    let opts = d3d_mujoco::options_for_dims(job.env, &defaults, ds.obs_dim, ds.act_dim)
+        .context_with(|| "--env")?
+        .unwrap_or_default();
+    let env = d3d_mujoco::make(job.env, &opts).context_with(|| "--env")?;
+    let spec = env.spec().clone();
+    crate::ensure!(
+        ds.obs_dim == spec.obs_dim && ds.act_dim == spec.act_dim,
+        "{}: {}/{} obs/act dims, but {} has {}/{}",
+        flag(),
+        ds.obs_dim,
+        ds.act_dim,
+        spec.id,
+        spec.obs_dim,
+        spec.act_dim
+    );
+    let req = TrainRequest {
+        spec: &spec,
+        use_contact_forces: opts.use_contact_forces,
+        dataset: &ds,
+        dataset_path: job.dataset,
+        out: job.out,
+        resume: job.resume,
+        config: job.config,
+        device: job.device,
+        command: job.command.clone(),
+        train_drop: job.train_drop,
+    };
+    train(job.algo, &req, progress, warn)
+}
+
 /// `dataset.json` of a run folder: the data it trains on, so a resume on other data is refused.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DatasetRecord {

@@ -7,10 +7,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use d3d_algos::registry::{ConfigChoice, TrainDrop, TrainRequest};
+use d3d_algos::registry::{ConfigChoice, TrainDrop, TrainJob};
 use d3d_algos::Algo;
 use d3d_core::stop::StopSignal;
-use d3d_mujoco::EnvOptions;
 use d3d_nn::Preset;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -68,32 +67,10 @@ pub struct TrainArgs {
 pub fn run(a: &TrainArgs) -> Result<()> {
     let device = d3d_algos::runtime::parse_device(&a.device)?;
     d3d_nn::set_threads(a.threads).context("--threads")?;
-    if let Some(s) = a.steps {
-        anyhow::ensure!(s > 0, "--steps: must be at least 1");
-    }
-    let (ds, _) = d3d_data::read_any(&a.dataset)
-        .with_context(|| format!("--dataset {}", a.dataset.display()))?;
-    // Ant: the observation layout of the dataset (D4RL's ant: contact forces, 111 dims)
-    let opts = d3d_mujoco::options_for_dims(&a.env, &EnvOptions::default(), ds.obs_dim, ds.act_dim)
-        .context("--env")?
-        .unwrap_or_default();
-    let env = d3d_mujoco::make(&a.env, &opts).context("--env")?;
-    let spec = env.spec().clone();
-    anyhow::ensure!(
-        ds.obs_dim == spec.obs_dim && ds.act_dim == spec.act_dim,
-        "--dataset {}: {}/{} obs/act dims, but {} has {}/{}",
-        a.dataset.display(),
-        ds.obs_dim,
-        ds.act_dim,
-        spec.id,
-        spec.obs_dim,
-        spec.act_dim
-    );
-    let req = TrainRequest {
-        spec: &spec,
-        use_contact_forces: opts.use_contact_forces,
-        dataset: &ds,
-        dataset_path: &a.dataset,
+    let job = TrainJob {
+        algo: a.algo,
+        env: &a.env,
+        dataset: &a.dataset,
         out: &a.out,
         resume: a.resume,
         config: ConfigChoice {
@@ -119,9 +96,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .progress_chars("=> "),
     );
     let stop = StopSignal::install().context("cannot install the signal handlers")?;
-    let result = d3d_algos::registry::train(
-        a.algo,
-        &req,
+    let result = d3d_algos::registry::train_job(
+        &job,
         &mut |p| {
             bar.set_length(p.total as u64);
             bar.set_position(p.step as u64);

@@ -15,6 +15,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
+/// libtorch's generator is global (weight init, per-step seeds): the tests that train hold
+/// this lock, so two of them never draw from it at once.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn setup() -> std::sync::MutexGuard<'static, ()> {
+    tch::set_num_threads(1);
+    TORCH_RNG
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 const L: [[f32; 3]; 2] = [[-1.2, 0.4, 0.3], [0.5, -0.9, 0.8]];
 const C: [f32; 2] = [0.2, -0.1];
 
@@ -58,7 +69,7 @@ fn meta() -> PolicyMeta {
 
 #[test]
 fn bc_clones_a_known_policy() {
-    tch::set_num_threads(1);
+    let _g = setup();
     let ds = dataset();
     let dir = tempfile::tempdir().expect("tmp");
     let cfg = BcConfig {
@@ -117,7 +128,7 @@ fn bc_clones_a_known_policy() {
 /// where it stopped, and resuming it repeats the uninterrupted run.
 #[test]
 fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
-    tch::set_num_threads(1);
+    let _g = setup();
     let ds = dataset();
     let cfg = BcConfig {
         train_steps: 60,

@@ -12,6 +12,17 @@ use d3d_nn::d3d_train::train_d3d;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Tensor};
 
+/// libtorch's generator is global (weight init, per-step seeds): the tests that train hold
+/// this lock, so two of them never draw from it at once.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn setup() -> std::sync::MutexGuard<'static, ()> {
+    tch::set_num_threads(1);
+    TORCH_RNG
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// Files of one D3D checkpoint.
 const FILES: [&str; 4] = [
     "model.safetensors",
@@ -78,6 +89,7 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn a_run_killed_during_a_checkpoint_resumes_into_the_uninterrupted_run() {
+    let _g = setup();
     let tmp = tempfile::tempdir().expect("tmp");
     let root = tmp.path();
     let full = root.join("full");
@@ -181,7 +193,7 @@ fn recover_keeps_what_is_not_its_own() {
 /// where it stopped, and resuming it repeats the uninterrupted run.
 #[test]
 fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_run() {
-    tch::set_num_threads(1);
+    let _g = setup();
     let tmp = tempfile::tempdir().expect("tmp");
     let (full, cut) = (tmp.path().join("full"), tmp.path().join("cut"));
     train(&full, 30, false);

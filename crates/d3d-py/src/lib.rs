@@ -2,7 +2,8 @@
 //! tasks behind the RDMDP frame-drop wrapper, one at a time ([`env::Env`]) or N stepped across
 //! threads with the GIL released ([`env::VecEnv`]), datasets as numpy arrays
 //! ([`data::load_dataset`]), the registry's agents ([`agent::Agent`]) and the evaluator
-//! ([`agent::evaluate`]), which also runs a Python callable under the same protocol and seeds.
+//! ([`agent::evaluate`]), which also runs a Python callable under the same protocol and seeds,
+//! and offline training ([`train::train`]).
 //!
 //! The Python half loads torch's libtorch and the mujoco wheel's libmujoco before this module,
 //! so the process holds one of each; see `python/d3d/_native.py`.
@@ -14,6 +15,7 @@ mod agent;
 mod data;
 mod env;
 mod progress;
+mod train;
 
 /// A bad argument or file, as the CLI words it: one line, raised as `ValueError`.
 pub(crate) fn value_error(e: impl std::fmt::Display) -> PyErr {
@@ -82,5 +84,6 @@ fn _d3d(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(data::collect, m)?)?;
     m.add_function(wrap_pyfunction!(agent::load_agent, m)?)?;
     m.add_function(wrap_pyfunction!(agent::evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(train::train, m)?)?;
     Ok(())
 }

@@ -1,7 +1,9 @@
-//! One progress display for the long calls (`evaluate`, `collect`): an indicatif bar (hidden
+//! One progress display for the long calls (`evaluate`, `collect`, `train`): an indicatif bar (hidden
 //! where stderr is not a terminal, or when the caller asks for none), and Python's signals
 //! checked at every step, so Ctrl-C stops the call; the KeyboardInterrupt is kept and raised
 //! once the library returns.
+
+use std::ops::ControlFlow;
 
 use d3d_algos::collect::CollectProgress;
 use d3d_algos::EvalProgress;
@@ -87,5 +89,31 @@ impl CollectProgress for Bar {
     }
     fn stop(&mut self) -> Option<String> {
         self.check()
+    }
+}
+
+impl Bar {
+    /// A training step's progress: the bar follows it, and Python's signals (Ctrl-C) stop the
+    /// run, which then saves a checkpoint of the step it is at.
+    pub(crate) fn train_step(&mut self, p: &d3d_algos::TrainProgress) -> ControlFlow<()> {
+        if let Some(b) = &self.bar {
+            b.set_length(p.total as u64);
+            b.set_position(p.step as u64);
+            if let Some(m) = &p.message {
+                b.set_message(m.clone());
+            }
+        }
+        match self.check() {
+            Some(_) => ControlFlow::Break(()),
+            None => ControlFlow::Continue(()),
+        }
+    }
+
+    /// A warning, printed above the bar.
+    pub(crate) fn warn(&self, what: &str) {
+        match &self.bar {
+            Some(b) => b.suspend(|| eprintln!("warning: {what}")),
+            None => eprintln!("warning: {what}"),
+        }
     }
 }

@@ -131,3 +131,19 @@ class Agent:
         """Actions [n, act_dim] for observations [n, obs_dim]; dropped rows are estimated."""
     def substitutes(self) -> npt.NDArray[np.float64] | None:
         """The states put in place of dropped observations at the last ``act`` (NaN: none)."""
+def train(
+    algo: str,
+    env: str,
+    dataset: str,
+    out: str,
+    preset: str | None = None,
+    config: str | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    resume: bool = False,
+    train_drop_rate: float | None = None,
+    train_drop_seed: int = 0,
+    device: str = "cpu",
+    threads: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]: ...
