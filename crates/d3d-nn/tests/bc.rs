@@ -10,21 +10,12 @@ use d3d_core::Dataset;
 use d3d_nn::bc::{dataset_loss, train_bc, BcConfig, POLICY_FILE};
 use d3d_nn::d3d::Preset;
 use d3d_nn::policy::{ActorPolicy, PolicyMeta};
-use d3d_nn::training::TrainError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::Device;
 
-/// libtorch's generator is global (weight init, per-step seeds): the tests that train hold
-/// this lock, so two of them never draw from it at once.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn setup() -> std::sync::MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
+mod common;
+use common::*;
 
 const L: [[f32; 3]; 2] = [[-1.2, 0.4, 0.3], [0.5, -0.9, 0.8]];
 const C: [f32; 2] = [0.2, -0.1];
@@ -142,39 +133,16 @@ fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
     );
     let go_on = &mut |_: &d3d_nn::bc::BcProgress| ControlFlow::Continue(());
     train_bc(&cfg, meta(), &ds, full.path(), false, Device::Cpu, go_on).expect("train");
-    let e = train_bc(
+    let stopped = train_bc(
         &cfg,
         meta(),
         &ds,
         cut.path(),
         false,
         Device::Cpu,
-        &mut |p| {
-            if p.step == 33 {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
-        },
-    )
-    .err()
-    .expect("stopped");
-    assert!(
-        matches!(
-            e,
-            TrainError::Interrupted {
-                step: 33,
-                checkpoint: Some(33)
-            }
-        ),
-        "{e}"
+        &mut stop_after(33, |p: &d3d_nn::bc::BcProgress| p.step),
     );
-    // the checkpoint is the stop's own, not the one before it
-    let state = d3d_nn::checkpoint::file(cut.path(), "state.json");
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
-    assert_eq!(state["step"], 33);
-    assert!(e.to_string().contains("checkpoint saved there"), "{e}");
+    assert_stopped_at(stopped, cut.path(), 33);
     let m = train_bc(&cfg, meta(), &ds, cut.path(), true, Device::Cpu, go_on).expect("resume");
     assert_eq!(m.step(), 60);
     let read = |d: &std::path::Path| {

@@ -12,16 +12,8 @@ use d3d_nn::d3d_train::train_d3d;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Tensor};
 
-/// libtorch's generator is global (weight init, per-step seeds): the tests that train hold
-/// this lock, so two of them never draw from it at once.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn setup() -> std::sync::MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
+mod common;
+use common::*;
 
 /// Files of one D3D checkpoint.
 const FILES: [&str; 4] = [
@@ -197,32 +189,15 @@ fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().expect("tmp");
     let (full, cut) = (tmp.path().join("full"), tmp.path().join("cut"));
     train(&full, 30, false);
-    let e = train_d3d(
+    let stopped = train_d3d(
         &config(30),
         &dataset(),
         &cut,
         false,
         Device::Cpu,
-        &mut |p| {
-            if p.step == 15 {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
-        },
-    )
-    .err()
-    .expect("stopped");
-    assert!(
-        matches!(
-            e,
-            d3d_nn::training::TrainError::Interrupted {
-                step: 15,
-                checkpoint: Some(15)
-            }
-        ),
-        "{e}"
+        &mut stop_after(15, |p: &d3d_nn::d3d_train::TrainProgress| p.step),
     );
+    assert_stopped_at(stopped, &cut, 15);
     let loaded = d3d_nn::d3d::D3dModel::load(&cut, Device::Cpu, true).expect("load");
     assert_eq!(loaded.step(), 15);
     train(&cut, 30, true);

@@ -9,24 +9,17 @@ use std::collections::HashMap;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Mutex, MutexGuard, PoisonError};
 
 use d3d_core::Dataset;
 use d3d_nn::cql::{train_cql, CqlBatch, CqlConfig, CqlModel, CqlNoise, POLICY_FILE};
 use d3d_nn::policy::{ActorPolicy, PolicyMeta};
-use d3d_nn::training::TrainError;
 use d3d_nn::Preset;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-/// libtorch's generator is global: tests that seed it hold this lock.
-static TORCH_RNG: Mutex<()> = Mutex::new(());
-
-fn setup() -> MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG.lock().unwrap_or_else(PoisonError::into_inner)
-}
+mod common;
+use common::*;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -384,38 +377,16 @@ fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
         none,
     )
     .expect("train");
-    let e = train_cql(
+    let stopped = train_cql(
         &tiny(300),
         meta(2, 2),
         &ds,
         b.path(),
         false,
         Device::Cpu,
-        &mut |p| {
-            if p.step == 137 {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
-        },
-    )
-    .err()
-    .expect("stopped");
-    assert!(
-        matches!(
-            e,
-            TrainError::Interrupted {
-                step: 137,
-                checkpoint: Some(137)
-            }
-        ),
-        "{e}"
+        &mut stop_after(137, |p: &d3d_nn::cql::CqlProgress| p.step),
     );
-    // the checkpoint is the stop's own, not the one before it
-    let state = d3d_nn::checkpoint::file(b.path(), "state.json");
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
-    assert_eq!(state["step"], 137);
+    assert_stopped_at(stopped, b.path(), 137);
     let m = train_cql(
         &tiny(300),
         meta(2, 2),

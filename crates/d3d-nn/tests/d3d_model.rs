@@ -26,15 +26,8 @@ use d3d_nn::unet::UnetConfig;
 use rand::{Rng, SeedableRng};
 use tch::{Device, Kind, Tensor};
 
-/// libtorch has one global generator: tests that seed and sample hold this lock.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn setup() -> std::sync::MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
+mod common;
+use common::*;
 
 fn identity_meta(obs: usize, act: usize) -> ModelMeta {
     ModelMeta {

@@ -19,15 +19,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-/// libtorch has one global generator: tests that seed and sample hold this lock.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn setup() -> std::sync::MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
+mod common;
+use common::*;
 
 /// 4 episodes of 12 steps of s' = A s + B a, obs 3 / act 2, actions a = 0.8·tanh(L s + c_e)
 /// with a per-episode offset c_e (so the return-to-go tells the episodes apart), reward
@@ -564,30 +557,15 @@ fn a_run_stopped_between_checkpoints_resumes_into_the_uninterrupted_one() {
     let full = tempfile::tempdir().expect("tmp");
     let whole = train_dt(&cfg, &ds, full.path(), false, Device::Cpu, go_on).expect("run");
     let cut = tempfile::tempdir().expect("tmp");
-    let e = train_dt(&cfg, &ds, cut.path(), false, Device::Cpu, &mut |p| {
-        if p.step == 45 {
-            ControlFlow::Break(())
-        } else {
-            ControlFlow::Continue(())
-        }
-    })
-    .err()
-    .expect("stopped");
-    assert!(
-        matches!(
-            e,
-            d3d_nn::training::TrainError::Interrupted {
-                step: 45,
-                checkpoint: Some(45)
-            }
-        ),
-        "{e}"
+    let stopped = train_dt(
+        &cfg,
+        &ds,
+        cut.path(),
+        false,
+        Device::Cpu,
+        &mut stop_after(45, |p: &d3d_nn::dt_train::DtProgress| p.step),
     );
-    // the checkpoint is the stop's own, not the one before it
-    let state = d3d_nn::checkpoint::file(cut.path(), "state.json");
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(state).expect("state")).expect("json");
-    assert_eq!(state["step"], 45);
+    assert_stopped_at(stopped, cut.path(), 45);
     let resumed = train_dt(&cfg, &ds, cut.path(), true, Device::Cpu, go_on).expect("resume");
     assert_eq!(resumed.step(), 60);
     for (name, a) in whole.net().var_store().variables() {

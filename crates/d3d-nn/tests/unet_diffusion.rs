@@ -20,20 +20,12 @@ use d3d_nn::NnError;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+mod common;
+use common::*;
+
 /// `bench/dd_unet_ref.py count` (DD's TemporalUnet with transition_dim 11 (Hopper), dim 128,
 /// dim_mults (1, 4, 8), kernel 5, returns_condition=True) printed `params 59732491`.
 const PAPER_HOPPER_PARAMS: i64 = 59_732_491;
-
-/// libtorch has one global generator (seeded by `tch::manual_seed`): tests that seed and sample
-/// hold this lock so a concurrent test cannot reseed the stream under them.
-static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn setup() -> std::sync::MutexGuard<'static, ()> {
-    tch::set_num_threads(1);
-    TORCH_RNG
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
 
 fn small(dim: i64, mults: &[i64]) -> UnetConfig {
     UnetConfig {
