@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,6 +31,15 @@ def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     if check and out.returncode != 0:
         pytest.fail(f"d3d {' '.join(args)} failed ({out.returncode}): {out.stderr}")
     return out
+
+
+def python_child(code: str) -> subprocess.Popen:
+    """Starts `python -c code` with pipes and SIGINT's default disposition: a test run from a
+    non-interactive shell's background job inherits SIGINT ignored, and a Python started so
+    ignores it too (no KeyboardInterrupt)."""
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def read_json(path: Path) -> dict:

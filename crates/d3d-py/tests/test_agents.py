@@ -18,7 +18,7 @@ import pytest
 import torch
 
 import d3d
-from conftest import ALGOS, cli, read_json
+from conftest import ALGOS, cli, python_child, read_json
 
 RATES = [0.0, 0.5]
 
@@ -249,8 +249,7 @@ def test_ctrl_c_stops_a_long_call_and_python_threads_run_meanwhile(tmp_path, cal
         except KeyboardInterrupt:
             print("interrupted", round(time.time() - t0, 1), ticks[0], flush=True)
     """)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = python_child(code)
     assert proc.stdout.readline().strip() == "ready"
     time.sleep(2.0)
     proc.send_signal(signal.SIGINT)

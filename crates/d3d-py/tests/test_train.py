@@ -7,14 +7,13 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 
 import pytest
 
 import d3d
-from conftest import ALGOS
+from conftest import ALGOS, python_child
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))
@@ -46,8 +45,7 @@ def test_ctrl_c_stops_training_at_a_checkpoint_and_resume_goes_on(tmp_path, hopp
         except KeyboardInterrupt:
             print("interrupted", flush=True)
     """)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = python_child(code)
     assert proc.stdout.readline().strip() == "ready"
     t0 = time.time()
     while not (out / "metrics.jsonl").exists():
