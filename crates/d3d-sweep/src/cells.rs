@@ -183,10 +183,6 @@ pub(crate) enum Status {
     Todo,
 }
 
-/// A trained cell whose run (finished or partial) has another config than the one the sweep
-/// gives the cell now (its `configs` file, `preset` or `steps` changed since): what the sweep
-/// would train it from, for a warning. The cell keeps its results; the sweep does not delete
-/// a run to retrain it.
 /// What a cell's training is asked for, as `d3d train` gets it from the sweep's flags: the
 /// algo's preset, its `configs` file for the task, its `steps`, the cell's seed.
 pub(crate) fn config_choice<'a>(sw: &'a Sweep, cell: &Cell) -> ConfigChoice<'a> {
@@ -199,6 +195,10 @@ pub(crate) fn config_choice<'a>(sw: &'a Sweep, cell: &Cell) -> ConfigChoice<'a> 
     }
 }
 
+/// A trained cell whose run (finished or partial) has another config than the one the sweep
+/// gives the cell now (its `configs` file, `preset` or `steps` changed since): what the sweep
+/// would train it from, for a warning. The cell keeps its results; the sweep does not delete
+/// a run to retrain it.
 pub(crate) fn other_config(sw: &Sweep, cell: &Cell) -> Option<String> {
     let dir = cell.run_dir();
     if !cell.trains(sw) || !dir.join("config.toml").is_file() {
