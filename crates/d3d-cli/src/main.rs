@@ -107,17 +107,16 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) if e.downcast_ref::<Interrupted>().is_some() => {
-            eprintln!("d3d: {}", d3d_sweep::one_line(&e));
-            ExitCode::from(
-                e.downcast_ref::<Interrupted>()
-                    .map_or(1, |i| exit_code(i.signal)),
-            )
-        }
-        Err(e) => {
-            eprintln!("d3d: error: {}", d3d_sweep::one_line(&e));
-            ExitCode::from(2)
-        }
+        Err(e) => match e.downcast_ref::<Interrupted>() {
+            Some(i) => {
+                eprintln!("d3d: {}", d3d_sweep::one_line(&e));
+                ExitCode::from(exit_code(i.signal))
+            }
+            None => {
+                eprintln!("d3d: error: {}", d3d_sweep::one_line(&e));
+                ExitCode::from(2)
+            }
+        },
     }
 }
 
