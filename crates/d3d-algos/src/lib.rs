@@ -10,6 +10,7 @@
 //! - [`report`] — [`EvalReport`], the results file every writer and reader shares.
 //! - [`collect`](mod@collect) — datasets made by rolling a policy out (`d3d collect`).
 //! - [`config`] — how a run's config is made from a preset, a config file or the run itself.
+//! - [`online`] — TD3 and RLRD trained online from arguments (`d3d train-online`, Python).
 //! - [`policies`] — the shipped policies (TD3 `expert` / `medium` per task) and policy files.
 //! - [`runtime`] — process settings: MKL's pinned code path, `--device` strings.
 //! - [`algos`] — one file per algorithm, registered in [`registry`].
@@ -19,6 +20,7 @@ pub mod algos;
 pub mod collect;
 pub mod config;
 pub mod evaluate;
+pub mod online;
 pub mod policies;
 pub mod registry;
 pub mod report;

@@ -4,16 +4,17 @@
 //! `checkpoints.jsonl`) and `--resume` after a kill; TD3's `--save-replay` writes every
 //! transition the run collected as a D4RL dataset.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::ops::ControlFlow;
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use d3d_algos::online::{
+    record_line, train_rlrd, train_td3, OnlineProgress, OnlineSummary, RlrdJob, Td3Job,
+    TD3_DEFAULTS,
+};
 use d3d_core::stop::StopSignal;
-use d3d_core::MetaValue;
-use d3d_mujoco::EnvOptions;
-use d3d_nn::online::{check_replay_complete, export_replay, train_td3, OnlineConfig};
-use d3d_nn::td3::Td3Config;
+use d3d_nn::rlrd::Backup;
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Subcommand)]
@@ -31,7 +32,7 @@ pub struct Td3Args {
     #[arg(long)]
     env: String,
     /// Total environment steps.
-    #[arg(long, default_value_t = d3d_nn::online::DEFAULT_STEPS)]
+    #[arg(long, default_value_t = TD3_DEFAULTS.steps)]
     steps: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -42,15 +43,15 @@ pub struct Td3Args {
     #[arg(long)]
     resume: bool,
     /// Evaluate every this many steps (10 episodes, no drops, deterministic policy).
-    #[arg(long, default_value_t = 5_000)]
+    #[arg(long, default_value_t = TD3_DEFAULTS.eval_interval)]
     eval_interval: usize,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = TD3_DEFAULTS.eval_episodes)]
     eval_episodes: usize,
     /// Save a policy and the resume state every this many steps.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(long, default_value_t = TD3_DEFAULTS.checkpoint_interval)]
     checkpoint_interval: usize,
     /// Uniform random actions for the first steps (TD3's start_timesteps).
-    #[arg(long, default_value_t = 25_000)]
+    #[arg(long, default_value_t = TD3_DEFAULTS.start_steps)]
     start_steps: usize,
     /// Ant: observe the contact forces (Ant-v4: 111 dims, as D4RL's ant).
     #[arg(long)]
@@ -77,111 +78,66 @@ pub fn run(cmd: &TrainOnlineCommand) -> Result<()> {
 }
 
 fn td3(a: &Td3Args) -> Result<()> {
-    anyhow::ensure!(a.steps > 0, "--steps: must be at least 1");
     let device = d3d_algos::runtime::parse_device(&a.device)?;
-    // a run folder of another algorithm is not overwritten
-    d3d_algos::registry::check_folder_algo(
-        &a.out,
-        d3d_algos::Algo::Td3,
-        "--out",
-        "a TD3 run (train-online td3)",
-    )?;
     d3d_nn::set_threads(a.threads).context("--threads")?;
-    let opts = EnvOptions {
-        use_contact_forces: a.use_contact_forces,
-    };
-    d3d_mujoco::make(&a.env, &opts).context("--env")?;
-    let cfg = OnlineConfig {
-        env: a.env.clone(),
-        use_contact_forces: a.use_contact_forces,
+    let job = Td3Job {
+        resume: a.resume,
         steps: a.steps,
         seed: a.seed,
         eval_interval: a.eval_interval,
         eval_episodes: a.eval_episodes,
         checkpoint_interval: a.checkpoint_interval,
-        td3: Td3Config {
-            start_steps: a.start_steps,
-            ..Td3Config::default()
-        },
+        start_steps: a.start_steps,
+        use_contact_forces: a.use_contact_forces,
+        device,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        save_replay: a.save_replay.as_deref(),
+        ..Td3Job::new(&a.env, &a.out)
     };
-    if let Some(file) = &a.save_replay {
-        // refuse before training, not after it
-        let ctx = || format!("--save-replay {}", file.display());
-        anyhow::ensure!(
-            a.steps <= cfg.td3.buffer_size,
-            "{}: --steps {} is more than the replay buffer holds ({}), the oldest transitions \
-             would be overwritten",
-            ctx(),
-            a.steps,
-            cfg.td3.buffer_size
-        );
-        if a.resume {
-            check_replay_complete(&a.out).with_context(ctx)?;
-        }
-    }
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
-    let bar = ProgressBar::new(a.steps as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} TD3 {msg} [{bar:30}] {human_pos}/{human_len} steps, {per_sec}, ETA {eta}",
-        )?
-        .progress_chars("=> "),
-    );
-    let make = || d3d_mujoco::make(&a.env, &opts);
-    let env_id = a.env.clone();
+    let bar = progress_bar("TD3")?;
     let stop = StopSignal::install().context("cannot install the signal handlers")?;
-    let records = train_td3(&cfg, &a.out, a.resume, device, &command, &make, &mut |p| {
-        bar.set_position(p.step as u64);
-        if p.step.is_multiple_of(1000) {
-            let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
-            bar.set_message(format!("{env_id} eval {eval}"));
-        }
-        crate::stop_flow(&stop)
-    })
-    .with_context(|| format!("--out {}", a.out.display()));
+    let summary = train_td3(&job, &mut |p| show(&bar, &a.env, p, &stop));
     bar.finish_and_clear();
-    let records = records.map_err(|e| crate::interrupted_or(e, &stop))?;
-    println!(
-        "{} TD3 seed {}: {} checkpoints in {}",
-        a.env,
-        a.seed,
-        records.len(),
-        a.out.display()
-    );
-    print_records(&records);
-    if let Some(file) = &a.save_replay {
-        save_replay(&a.out, file).with_context(|| format!("--save-replay {}", file.display()))?;
-    }
+    let summary = summary.map_err(|e| crate::interrupted_or(e, &stop))?;
+    print_summary(&summary);
     Ok(())
 }
 
-/// Writes the run's replay buffer (every transition, in order) as a D4RL dataset.
-fn save_replay(run: &Path, file: &Path) -> Result<()> {
-    let (mut ds, info) = export_replay(run)?;
-    let mut meta = BTreeMap::new();
-    meta.insert("env".to_string(), MetaValue::Str(info.config.env.clone()));
-    meta.insert("policy".to_string(), MetaValue::Str("td3-replay".into()));
-    meta.insert("seed".to_string(), MetaValue::Int(info.config.seed as i64));
-    meta.insert("steps".to_string(), MetaValue::Int(info.step as i64));
-    meta.insert(
-        "d3d_version".to_string(),
-        MetaValue::Str(env!("CARGO_PKG_VERSION").to_string()),
+/// A bar over an online run's steps (its length is the run's, which a resumed run or a
+/// config file may set).
+fn progress_bar(name: &str) -> Result<ProgressBar> {
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {name} {{msg}} [{{bar:30}}] {{human_pos}}/{{human_len}} steps, \
+             {{per_sec}}, ETA {{eta}}"
+        ))?
+        .progress_chars("=> "),
     );
-    if let Some(c) = info.config.use_contact_forces {
-        meta.insert("use_contact_forces".to_string(), MetaValue::Bool(c));
+    Ok(bar)
+}
+
+/// An environment step's progress on the bar (the latest evaluation every 1000 steps), and
+/// whether a signal asked the run to stop.
+fn show(bar: &ProgressBar, env: &str, p: &OnlineProgress, stop: &StopSignal) -> ControlFlow<()> {
+    bar.set_length(p.total as u64);
+    bar.set_position(p.step as u64);
+    if p.step.is_multiple_of(1000) {
+        let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
+        bar.set_message(format!("{env} eval {eval}"));
     }
-    ds.metadata = meta;
-    d3d_data::write_d4rl(file, &ds)?;
-    let s = ds.stats();
-    println!(
-        "replay: {} transitions, {} episodes, return {:.1} ± {:.1} -> {}",
-        s.transitions,
-        s.episodes,
-        s.return_mean,
-        s.return_std,
-        file.display()
-    );
-    Ok(())
+    crate::stop_flow(stop)
+}
+
+/// The run's line, one line per saved policy, and the replay dataset's.
+fn print_summary(s: &OnlineSummary) {
+    println!("{}", s.line);
+    for r in &s.records {
+        println!("{}", record_line(r));
+    }
+    if let Some(replay) = &s.replay {
+        println!("{replay}");
+    }
 }
 
 #[derive(Args)]
@@ -259,200 +215,36 @@ enum BackupArg {
     NStep,
 }
 
-/// The `--config` file of `train-online rlrd`.
-#[derive(serde::Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-struct RlrdFile {
-    delays: Option<d3d_nn::rlrd::DelaySettings>,
-    rlrd: Option<d3d_nn::rlrd::RlrdConfig>,
-}
-
-/// The run's settings: a resumed run's own, else the config file's and the defaults, with
-/// the flags on top.
-fn rlrd_config(a: &RlrdArgs) -> Result<d3d_nn::rlrd::RlrdRunConfig> {
-    use d3d_nn::rlrd::{Backup, DelaySettings, RlrdRunConfig};
-    let resumed = a.resume && a.out.join("config.toml").is_file();
-    let mut cfg = if resumed {
-        d3d_nn::rlrd::read_config(&a.out).with_context(|| format!("--out {}", a.out.display()))?
-    } else {
-        let file = match &a.config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p).map_err(|e| {
-                    d3d_algos::AlgoError::input(format!("--config {}: {e}", p.display()))
-                })?;
-                toml::from_str::<RlrdFile>(&text).map_err(|e| {
-                    d3d_algos::AlgoError::input(format!(
-                        "--config {}: {}",
-                        p.display(),
-                        e.message().trim()
-                    ))
-                })?
-            }
-            None => RlrdFile::default(),
-        };
-        let rate = a.drop_rate.unwrap_or(0.0);
-        let base = RlrdRunConfig::preset(a.preset, &a.env, rate);
-        let delays = file.delays.unwrap_or_else(|| {
-            if a.random_delays {
-                DelaySettings::reference_random()
-            } else {
-                base.delays.clone()
-            }
-        });
-        let mut cfg = RlrdRunConfig {
-            use_contact_forces: a.use_contact_forces,
-            seed: a.seed,
-            delays,
-            rlrd: file.rlrd.unwrap_or(base.rlrd.clone()),
-            ..base
-        };
-        for (field, flag) in [
-            (&mut cfg.eval_interval, a.eval_interval),
-            (&mut cfg.eval_episodes, a.eval_episodes),
-            (&mut cfg.checkpoint_interval, a.checkpoint_interval),
-        ] {
-            if let Some(v) = flag {
-                *field = v;
-            }
-        }
-        cfg
-    };
-    if let Some(s) = a.steps {
-        cfg.steps = s;
-    }
-    if let Some(r) = a.drop_rate {
-        // drops without a delay cap given: the paper's cap
-        if r > 0.0 && cfg.delays.max_obs_delay == 0 && a.max_obs_delay.is_none() && !resumed {
-            cfg.delays.max_obs_delay = DelaySettings::paper(r).max_obs_delay;
-        }
-        cfg.delays.drop_rate = r;
-    }
-    if a.random_delays && !cfg.delays.random_obs_delays && !resumed {
-        cfg.delays = DelaySettings::reference_random();
-    }
-    if let Some(m) = a.max_obs_delay {
-        cfg.delays.max_obs_delay = m;
-    }
-    if let Some(m) = a.max_act_delay {
-        cfg.delays.max_act_delay = m;
-    }
-    if let Some(s) = a.start_steps {
-        cfg.rlrd.start_steps = s;
-    }
-    if let Some(b) = a.backup {
-        cfg.rlrd.backup = match b {
+fn rlrd(a: &RlrdArgs) -> Result<()> {
+    let device = d3d_algos::runtime::parse_device(&a.device)?;
+    d3d_nn::set_threads(a.threads).context("--threads")?;
+    let job = RlrdJob {
+        resume: a.resume,
+        preset: a.preset,
+        config_file: a.config.as_deref(),
+        steps: a.steps,
+        seed: a.seed,
+        drop_rate: a.drop_rate,
+        random_delays: a.random_delays,
+        max_obs_delay: a.max_obs_delay,
+        max_act_delay: a.max_act_delay,
+        start_steps: a.start_steps,
+        backup: a.backup.map(|b| match b {
             BackupArg::Reference => Backup::Reference,
             BackupArg::NStep => Backup::NStep,
-        };
-    }
-    Ok(cfg)
-}
-
-fn rlrd(a: &RlrdArgs) -> Result<()> {
-    if let Some(s) = a.steps {
-        anyhow::ensure!(s > 0, "--steps: must be at least 1");
-    }
-    let device = d3d_algos::runtime::parse_device(&a.device)?;
-    d3d_algos::registry::check_folder_algo(
-        &a.out,
-        d3d_algos::Algo::Rlrd,
-        "--out",
-        "an RLRD run (train-online rlrd)",
-    )?;
-    d3d_nn::set_threads(a.threads).context("--threads")?;
-    let cfg = rlrd_config(a)?;
-    anyhow::ensure!(
-        cfg.env == a.env,
-        "--env {}: the run in --out {} is on {}",
-        a.env,
-        a.out.display(),
-        cfg.env
-    );
-    if let Some(r) = a.drop_rate {
-        anyhow::ensure!(
-            r.is_finite() && (0.0..1.0).contains(&r),
-            "--drop-rate {r}: must be in [0, 1)"
-        );
-    }
-    for (flag, v) in [
-        ("--max-obs-delay", a.max_obs_delay),
-        ("--max-act-delay", a.max_act_delay),
-    ] {
-        if let Some(v) = v {
-            anyhow::ensure!(
-                v <= d3d_nn::rlrd::MAX_DELAY,
-                "{flag} {v}: more than d3d allows ({})",
-                d3d_nn::rlrd::MAX_DELAY
-            );
-        }
-    }
-    // what is left to check came from the config file (a new run) or the run itself
-    let source = match (&a.config, a.out.join("config.toml").is_file() && a.resume) {
-        (Some(p), false) => format!("--config {}", p.display()),
-        _ => format!("--out {}", a.out.display()),
+        }),
+        eval_interval: a.eval_interval,
+        eval_episodes: a.eval_episodes,
+        checkpoint_interval: a.checkpoint_interval,
+        use_contact_forces: a.use_contact_forces,
+        device,
+        ..RlrdJob::new(&a.env, &a.out)
     };
-    cfg.validate()
-        .map_err(|e| d3d_algos::AlgoError::input(format!("{source}: {e}")))?;
-    let opts = EnvOptions {
-        use_contact_forces: cfg.use_contact_forces,
-    };
-    d3d_mujoco::make(&a.env, &opts).context("--env")?;
-    let bar = ProgressBar::new(cfg.steps as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} RLRD {msg} [{bar:30}] {human_pos}/{human_len} steps, {per_sec}, ETA {eta}",
-        )?
-        .progress_chars("=> "),
-    );
-    let make = || d3d_mujoco::make(&a.env, &opts);
-    let env_id = a.env.clone();
+    let bar = progress_bar("RLRD")?;
     let stop = StopSignal::install().context("cannot install the signal handlers")?;
-    let records = d3d_nn::rlrd::train_rlrd(&cfg, &a.out, a.resume, device, &make, &mut |p| {
-        bar.set_position(p.step as u64);
-        if p.step.is_multiple_of(1000) {
-            let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
-            bar.set_message(format!("{env_id} eval {eval}"));
-        }
-        crate::stop_flow(&stop)
-    })
-    .with_context(|| format!("--out {}", a.out.display()));
+    let summary = train_rlrd(&job, &mut |p| show(&bar, &a.env, p, &stop));
     bar.finish_and_clear();
-    let records = records.map_err(|e| crate::interrupted_or(e, &stop))?;
-    let d = &cfg.delays;
-    println!(
-        "{} RLRD seed {} ({}): {} checkpoints in {}",
-        a.env,
-        a.seed,
-        if d.random_obs_delays {
-            format!(
-                "random delays, observation 0-{}, action 1-{}",
-                d.max_obs_delay,
-                d.max_act_delay + 1
-            )
-        } else {
-            format!(
-                "drop rate {}, observation delay cap {}",
-                d.drop_rate, d.max_obs_delay
-            )
-        },
-        records.len(),
-        a.out.display()
-    );
-    print_records(&records);
+    let summary = summary.map_err(|e| crate::interrupted_or(e, &stop))?;
+    print_summary(&summary);
     Ok(())
-}
-
-/// One line per saved policy: its step and evaluated return.
-fn print_records(records: &[d3d_nn::online::CheckpointRecord]) {
-    for r in records {
-        println!(
-            "  step {:>8}  eval return {:>8.1} ± {:<6.1} normalized {}{}",
-            r.step,
-            r.eval_return_mean,
-            r.eval_return_ci95,
-            r.eval_normalized.map_or("-".into(), |n| format!("{n:.1}")),
-            r.eval_success_rate
-                .map_or(String::new(), |s| format!("  success {:.0}%", 100.0 * s))
-        );
-    }
 }

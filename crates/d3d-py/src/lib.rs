@@ -3,7 +3,7 @@
 //! threads with the GIL released ([`env::VecEnv`]), datasets as numpy arrays
 //! ([`data::load_dataset`]), the registry's agents ([`agent::Agent`]) and the evaluator
 //! ([`agent::evaluate`]), which also runs a Python callable under the same protocol and seeds,
-//! and offline training ([`train::train`]).
+//! and training, offline ([`train::train`]) and online ([`train::train_online`]).
 //!
 //! The Python half loads torch's libtorch and the mujoco wheel's libmujoco before this module,
 //! so the process holds one of each; see `python/d3d/_native.py`.
@@ -85,5 +85,6 @@ fn _d3d(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(agent::load_agent, m)?)?;
     m.add_function(wrap_pyfunction!(agent::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(train::train, m)?)?;
+    m.add_function(wrap_pyfunction!(train::train_online, m)?)?;
     Ok(())
 }

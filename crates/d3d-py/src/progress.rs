@@ -103,6 +103,25 @@ impl Bar {
                 b.set_message(m.clone());
             }
         }
+        self.flow()
+    }
+
+    /// An online run's environment step: the bar follows it (with the latest evaluation), and
+    /// Python's signals (Ctrl-C) stop the run at its last checkpoint.
+    pub(crate) fn online_step(&mut self, p: &d3d_algos::online::OnlineProgress) -> ControlFlow<()> {
+        if let Some(b) = &self.bar {
+            b.set_length(p.total as u64);
+            b.set_position(p.step as u64);
+            if p.step.is_multiple_of(1000) {
+                let eval = p.last_eval.map_or("-".into(), |r| format!("{r:.0}"));
+                b.set_message(format!("eval {eval}"));
+            }
+        }
+        self.flow()
+    }
+
+    /// Break once Python's signals say so.
+    fn flow(&mut self) -> ControlFlow<()> {
         match self.check() {
             Some(_) => ControlFlow::Break(()),
             None => ControlFlow::Continue(()),

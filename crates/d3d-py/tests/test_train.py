@@ -1,6 +1,7 @@
 """Training from Python: `d3d.train` writes the run folder `d3d train` writes, weights equal bit
-for bit for every offline algorithm (one thread); Ctrl-C stops it with a checkpoint of the step
-it reached and `resume=True` goes on from there; bad arguments raise ValueError."""
+for bit for every offline algorithm (one thread), and `d3d.train_online` the one of `d3d
+train-online` for TD3 and RLRD; Ctrl-C stops either with a checkpoint and `resume=True` goes on
+from there; bad arguments raise ValueError."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import time
 import pytest
 
 import d3d
-from conftest import ALGOS, python_child
+from conftest import ALGOS, cli, python_child
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))
@@ -82,3 +83,88 @@ def test_bad_arguments_raise_value_error(tmp_path, hopper_data):
             d3d.train(**args)
     with pytest.raises(FileNotFoundError, match="none.hdf5"):
         d3d.train("bc", "Hopper-v4", tmp_path / "none.hdf5", tmp_path / "run", progress=False)
+
+
+# short online runs: the CLI's flags and the same settings as `d3d.train_online` arguments
+ONLINE = {
+    "td3": dict(steps=400, start_steps=100, eval_interval=200, eval_episodes=1,
+                checkpoint_interval=200),
+    "rlrd": dict(preset="tiny", drop_rate=0.4),
+}
+
+
+def flags(kwargs: dict) -> list[str]:
+    return [a for k, v in kwargs.items() for a in (f"--{k.replace('_', '-')}", str(v))]
+
+
+@pytest.mark.parametrize("algo", sorted(ONLINE))
+def test_train_online_writes_the_clis_run(tmp_path, algo):
+    cli_out, out = tmp_path / "cli", tmp_path / "py"
+    cli("train-online", algo, "--env", "Hopper-v4", "--threads", "1", "--out", str(cli_out),
+        *flags(ONLINE[algo]))
+    r = d3d.train_online(algo, "Hopper-v4", out, threads=1, progress=False, **ONLINE[algo])
+    records = [json.loads(line) for line in (cli_out / "checkpoints.jsonl").read_text().split()]
+    assert len(records) == 2 and r["steps"] == records[-1]["step"], (r, records)
+    assert [c["step"] for c in r["checkpoints"]] == [c["step"] for c in records]
+    assert [c["eval_return_mean"] for c in r["checkpoints"]] == \
+        [c["eval_return_mean"] for c in records]
+    policies = sorted(p.name for p in cli_out.glob("policy_*.safetensors"))
+    assert len(policies) == 2, policies
+    for name in policies + ["state/nets.safetensors"]:
+        assert (out / name).read_bytes() == (cli_out / name).read_bytes(), name
+    assert r["summary"].startswith(f"Hopper-v4 {algo.upper()} seed 0"), r["summary"]
+    agent = d3d.load_agent(str(out))
+    assert agent.algo == algo
+
+
+def test_ctrl_c_stops_online_training_and_resume_goes_on(tmp_path):
+    out = tmp_path / "td3"
+    settings = dict(ONLINE["td3"], steps=10**9)
+    code = textwrap.dedent(f"""
+        import d3d
+        print("ready", flush=True)
+        try:
+            d3d.train_online("td3", "Hopper-v4", {str(out)!r}, threads=1, progress=False,
+                             **{settings!r})
+            print("finished")
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+    """)
+    proc = python_child(code)
+    assert proc.stdout.readline().strip() == "ready"
+    t0 = time.time()
+    while not (out / "checkpoints.jsonl").exists():
+        assert time.time() - t0 < 60, "no checkpoint within 60 s"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    try:
+        stdout, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("training did not stop within 30 s of SIGINT")
+    assert stdout.strip() == "interrupted", (stdout, stderr)
+    last = json.loads((out / "checkpoints.jsonl").read_text().split()[-1])["step"]
+    assert "interrupted at step" in stderr and str(last) in stderr, stderr
+    r = d3d.train_online("td3", "Hopper-v4", out, resume=True, threads=1, progress=False,
+                         **dict(settings, steps=last + 200))
+    assert r["steps"] == last + 200, r
+
+
+def test_train_online_bad_arguments_raise_value_error(tmp_path):
+    cases = [
+        (dict(algo="bc"), "algo bc: not td3 or rlrd"),
+        (dict(algo="td3", preset=None, drop_rate=0.2), "drop_rate: not a TD3 setting"),
+        (dict(save_replay=tmp_path / "r.hdf5"), "save_replay: not an RLRD setting"),
+        (dict(drop_rate=1.0), "--drop-rate 1: must be in"),
+        (dict(drop_rate=0.2, random_delays=True), "--random-delays: not with --drop-rate"),
+        (dict(backup="td"), "backup td: not reference or n-step"),
+        (dict(preset="huge"), "preset huge"),
+        (dict(env="Nope-v0"), "--env"),
+    ]
+    for change, needle in cases:
+        args = dict(algo="rlrd", env="Hopper-v4", out=tmp_path / "run", preset="tiny",
+                    progress=False)
+        args.update(change)
+        with pytest.raises(ValueError, match=needle):
+            d3d.train_online(**args)
+    assert not (tmp_path / "run").exists()

@@ -8,6 +8,7 @@ algorithm in d3d's registry, and the evaluator the CLI runs.
 >>> env = gymnasium.make("d3d/Hopper-v4", drop_rate=0.4)
 >>> report = d3d.evaluate(my_policy, "Hopper-v4", drop_rates=[0, 0.4, 0.8], episodes=10)
 >>> d3d.train("d3d", "Hopper-v4", "data/hopper-v4-expert.hdf5", "runs/d3d-hopper")
+>>> d3d.train_online("rlrd", "Hopper-v4", "runs/rlrd-hopper", preset="cpu", drop_rate=0.4)
 
 Import it with torch installed (``torch==2.13.*``): the extension runs on torch's own libtorch.
 """
@@ -17,7 +18,7 @@ from ._native import _d3d
 from .agents import Agent, evaluate, load_agent
 from .data import collect, load_dataset, qlearning_dataset
 from .envs import D3DEnv, VecEnv, env_ids, register_envs
-from .training import train
+from .training import train, train_online
 
 __version__ = _d3d.__version__
 
@@ -40,4 +41,5 @@ __all__ = [
     "register_envs",
     "set_threads",
     "train",
+    "train_online",
 ]
