@@ -10,11 +10,38 @@ import signal
 import subprocess
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
 import d3d
 from conftest import ALGOS, cli, python_child
+
+
+def interrupt(call: str, wait_for: Path, within: float) -> tuple[str, str]:
+    """Runs `d3d.<call>` in a child Python, sends it SIGINT once `wait_for` exists, and
+    returns its stdout and stderr: stdout is `interrupted` where KeyboardInterrupt came."""
+    code = textwrap.dedent(f"""
+        import d3d
+        print("ready", flush=True)
+        try:
+            d3d.{call}
+            print("finished")
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+    """)
+    proc = python_child(code)
+    assert proc.stdout.readline().strip() == "ready"
+    t0 = time.time()
+    while not wait_for.exists():
+        assert time.time() - t0 < within, f"no {wait_for.name} within {within} s"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("training did not stop within 30 s of SIGINT")
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))
@@ -36,28 +63,9 @@ def test_train_writes_the_clis_run(tmp_path, hopper_data, runs, algo):
 
 def test_ctrl_c_stops_training_at_a_checkpoint_and_resume_goes_on(tmp_path, hopper_data):
     out = tmp_path / "bc"
-    code = textwrap.dedent(f"""
-        import d3d
-        print("ready", flush=True)
-        try:
-            d3d.train("bc", "Hopper-v4", {str(hopper_data)!r}, {str(out)!r}, preset="tiny",
-                      steps=10**9, threads=1, progress=False)
-            print("finished")
-        except KeyboardInterrupt:
-            print("interrupted", flush=True)
-    """)
-    proc = python_child(code)
-    assert proc.stdout.readline().strip() == "ready"
-    t0 = time.time()
-    while not (out / "metrics.jsonl").exists():
-        assert time.time() - t0 < 30, "no training within 30 s"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    try:
-        stdout, stderr = proc.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("training did not stop within 30 s of SIGINT")
+    stdout, stderr = interrupt(
+        f"train('bc', 'Hopper-v4', {str(hopper_data)!r}, {str(out)!r}, preset='tiny', "
+        "steps=10**9, threads=1, progress=False)", out / "metrics.jsonl", 30)
     assert stdout.strip() == "interrupted", (stdout, stderr)
     assert "checkpoint saved there" in stderr, stderr
     step = json.loads((out / "state.json").read_text())["step"]
@@ -120,28 +128,9 @@ def test_train_online_writes_the_clis_run(tmp_path, algo):
 def test_ctrl_c_stops_online_training_and_resume_goes_on(tmp_path):
     out = tmp_path / "td3"
     settings = dict(ONLINE["td3"], steps=10**9)
-    code = textwrap.dedent(f"""
-        import d3d
-        print("ready", flush=True)
-        try:
-            d3d.train_online("td3", "Hopper-v4", {str(out)!r}, threads=1, progress=False,
-                             **{settings!r})
-            print("finished")
-        except KeyboardInterrupt:
-            print("interrupted", flush=True)
-    """)
-    proc = python_child(code)
-    assert proc.stdout.readline().strip() == "ready"
-    t0 = time.time()
-    while not (out / "checkpoints.jsonl").exists():
-        assert time.time() - t0 < 60, "no checkpoint within 60 s"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    try:
-        stdout, stderr = proc.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("training did not stop within 30 s of SIGINT")
+    stdout, stderr = interrupt(
+        f"train_online('td3', 'Hopper-v4', {str(out)!r}, threads=1, progress=False, "
+        f"**{settings!r})", out / "checkpoints.jsonl", 60)
     assert stdout.strip() == "interrupted", (stdout, stderr)
     last = json.loads((out / "checkpoints.jsonl").read_text().split()[-1])["step"]
     assert "interrupted at step" in stderr and str(last) in stderr, stderr
