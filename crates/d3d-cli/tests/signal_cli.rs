@@ -1,8 +1,8 @@
 //! Stopping on a signal, through the CLI: `d3d train` on SIGINT (Ctrl-C) saves a checkpoint at
 //! the step it stopped, exits 130 with one line saying so, and `--resume` goes on from there;
-//! `d3d train-online` on SIGTERM stops with exit 143 and names its last checkpoint; a sweep on
-//! SIGTERM stops its running cell at a checkpoint, starts no other, logs it as stopped (not
-//! failed) and exits 143. (A SIGINT the process inherited as ignored, a background job of a
+//! `d3d train-online` on SIGTERM does the same with exit 143; a sweep on SIGTERM stops its
+//! running cell at a checkpoint, starts no other, logs it as stopped (not failed) and exits
+//! 143. (A SIGINT the process inherited as ignored, a background job of a
 //! non-interactive shell, stays ignored: the children here get the default one back.)
 
 use std::os::unix::process::CommandExt;
@@ -125,28 +125,27 @@ fn train_stops_at_a_checkpoint_on_sigint_and_resumes() {
     assert_eq!(state_step(&run), at + 20);
 }
 
-#[test]
-fn train_online_stops_on_sigterm_and_names_its_last_checkpoint() {
+/// `d3d train-online ALGO` with `settings` (evaluations and policy files every 200 steps) on
+/// SIGTERM: exit 143 with one line, the resume state saved at the stop's own step, the policy
+/// files those of the evaluations; `--resume` goes on from the stop.
+fn online_run_stops_with_a_checkpoint_of_its_step(algo: &str, settings: &[&str]) {
     let dir = tempfile::tempdir().expect("tmp");
     let run = dir.path().join("run");
-    let mut child = spawn(&[
-        "train-online",
-        "td3",
-        "--env",
-        "Hopper-v4",
-        "--steps",
-        "100000000",
-        "--start-steps",
-        "300",
-        "--eval-interval",
-        "200",
-        "--eval-episodes",
-        "1",
-        "--checkpoint-interval",
-        "200",
-        "--out",
-        s(&run),
-    ]);
+    let args = |steps: &str| -> Vec<String> {
+        let mut v: Vec<String> = ["train-online", algo, "--env", "Hopper-v4", "--steps", steps]
+            .into_iter()
+            .chain(settings.iter().copied())
+            .chain(["--eval-interval", "200", "--checkpoint-interval", "200"])
+            .chain(["--eval-episodes", "1", "--out", s(&run)])
+            .map(String::from)
+            .collect();
+        if steps != "100000000" {
+            v.push("--resume".into());
+        }
+        v
+    };
+    let first = args("100000000");
+    let mut child = spawn(&first.iter().map(String::as_str).collect::<Vec<_>>());
     wait_for(&mut child, "a first checkpoint", || {
         run.join("checkpoints.jsonl").is_file()
     });
@@ -154,25 +153,35 @@ fn train_online_stops_on_sigterm_and_names_its_last_checkpoint() {
     let (code, err) = finish(child);
     assert_eq!(code, Some(143), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
-    assert!(err.contains("stopped by SIGTERM"), "{err}");
-    // an online run stops where it is: its checkpoint is the last evaluation's, at a
-    // multiple of 200 (the stop's own step when the signal came right after one)
+    assert!(
+        err.contains("stopped by SIGTERM") && err.contains("checkpoint saved there"),
+        "{err}"
+    );
     let at = step_in(&err);
-    let last = match err.split("the last checkpoint is at step ").nth(1) {
-        Some(rest) => rest
-            .chars()
-            .take_while(char::is_ascii_digit)
-            .collect::<String>()
-            .parse::<u64>()
-            .expect("a checkpoint step"),
-        None => {
-            assert!(err.contains("checkpoint saved there"), "{err}");
-            at
-        }
-    };
-    assert!(last % 200 == 0 && last > 0 && at >= last, "{err}");
-    let recorded = read_json(&run.join("state/state.json"))["step"].clone();
-    assert_eq!(recorded, last, "{err}");
+    assert_eq!(state_step(&run.join("state")), at, "{err}");
+    let policies = std::fs::read_to_string(run.join("checkpoints.jsonl")).expect("records");
+    let last = policies.lines().last().expect("a record");
+    let last = serde_json::from_str::<serde_json::Value>(last).expect("json")["step"]
+        .as_u64()
+        .expect("a step");
+    assert!(last.is_multiple_of(200) && last > 0 && at >= last, "{err}");
+    let more = (at + 50).to_string();
+    let resume = args(&more);
+    ok(&d3d(&resume.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert_eq!(state_step(&run.join("state")), at + 50);
+}
+
+#[test]
+fn td3_stops_on_sigterm_with_a_checkpoint_of_its_step() {
+    online_run_stops_with_a_checkpoint_of_its_step("td3", &["--start-steps", "300"]);
+}
+
+#[test]
+fn rlrd_stops_on_sigterm_with_a_checkpoint_of_its_step() {
+    online_run_stops_with_a_checkpoint_of_its_step(
+        "rlrd",
+        &["--preset", "tiny", "--drop-rate", "0.4"],
+    );
 }
 
 #[test]

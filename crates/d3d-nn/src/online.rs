@@ -264,6 +264,8 @@ pub fn train_td3<E: Env>(
     let mut recent_returns: Vec<f64> = Vec::new();
     let t0 = Instant::now();
     let start_step = step;
+    // the step of the resume state on disk
+    let mut saved_at = step;
     let mut progress = Progress {
         step,
         total: cfg.steps,
@@ -394,27 +396,52 @@ pub fn train_td3<E: Env>(
                     rng: rng.clone(),
                     replay_since,
                 };
-                let text = serde_json::to_string(&st).map_err(|e| run_err(&state_json, e))?;
-                crate::checkpoint::commit(&state_dir, |stage: &Path| -> Result<(), TrainError> {
-                    td3.save(&stage.join("nets.safetensors"))?;
-                    td3.save_optim(&stage.join(OPTIM_FILE))?;
-                    buffer.save(&stage.join("replay.safetensors"))?;
-                    write_atomic(&stage.join("state.json"), &text)
-                })?;
+                save_resume(&state_dir, &st, &td3, &buffer)?;
+                saved_at = step;
             }
         }
         progress.step = step;
         progress.last_eval = last_eval;
         progress.critic_loss = Some(losses.critic);
-        // an online run checkpoints with its evaluations only: it stops where it is
+        // stopped: the resume state of this step (no policy file: those come with
+        // evaluations); a resume starts the episode in progress afresh, as after any
+        // checkpoint
         if on_progress(&progress).is_break() && step < cfg.steps {
+            if saved_at != step {
+                let st = ResumeState {
+                    step,
+                    updates: td3.updates,
+                    episodes,
+                    rng: rng.clone(),
+                    replay_since,
+                };
+                save_resume(&state_dir, &st, &td3, &buffer)?;
+            }
             return Err(TrainError::Interrupted {
                 step,
-                checkpoint: records.last().map(|r| r.step),
+                checkpoint: Some(step),
             });
         }
     }
     Ok(records)
+}
+
+/// Commits TD3's resume state (networks, optimizer moments, replay buffer, counters) as one
+/// step: a kill before the commit leaves the previous one.
+fn save_resume(
+    state_dir: &Path,
+    st: &ResumeState,
+    td3: &Td3,
+    buffer: &ReplayBuffer,
+) -> Result<(), TrainError> {
+    let state_json = state_dir.join("state.json");
+    let text = serde_json::to_string(st).map_err(|e| run_err(&state_json, e))?;
+    crate::checkpoint::commit(state_dir, |stage: &Path| -> Result<(), TrainError> {
+        td3.save(&stage.join("nets.safetensors"))?;
+        td3.save_optim(&stage.join(OPTIM_FILE))?;
+        buffer.save(&stage.join("replay.safetensors"))?;
+        write_atomic(&stage.join("state.json"), &text)
+    })
 }
 
 /// The checkpoint records of a finished or running run folder.

@@ -1115,6 +1115,8 @@ pub fn train_rlrd<E: Env>(
     let mut last_eval = records.last().map(|r| r.eval_return_mean);
     let t0 = Instant::now();
     let start_step = step;
+    // the step of the resume state on disk
+    let mut saved_at = step;
     let mut noise = vec![0f32; dims.act];
     while step < cfg.steps {
         for v in noise.iter_mut() {
@@ -1202,12 +1204,8 @@ pub fn train_rlrd<E: Env>(
                     episodes,
                     rng: rng.clone(),
                 };
-                let text = serde_json::to_string(&st).map_err(|e| run_err(&state_json, e))?;
-                crate::checkpoint::commit(&state_dir, |stage: &Path| -> Result<(), TrainError> {
-                    dcac.save_state(stage)?;
-                    replay.save(&stage.join("replay.safetensors"))?;
-                    write_atomic(&stage.join("state.json"), &text)
-                })?;
+                save_resume(&state_dir, &st, &dcac, &replay)?;
+                saved_at = step;
             }
         }
         let flow = on_progress(&Progress {
@@ -1215,15 +1213,43 @@ pub fn train_rlrd<E: Env>(
             total: cfg.steps,
             last_eval,
         });
-        // an online run checkpoints with its evaluations only: it stops where it is
+        // stopped: the resume state of this step (no policy file: those come with
+        // evaluations); a resume starts the episode in progress afresh, as after any
+        // checkpoint
         if flow.is_break() && step < cfg.steps {
+            if saved_at != step {
+                let st = ResumeState {
+                    step,
+                    updates: dcac.updates,
+                    episodes,
+                    rng: rng.clone(),
+                };
+                save_resume(&state_dir, &st, &dcac, &replay)?;
+            }
             return Err(TrainError::Interrupted {
                 step,
-                checkpoint: records.last().map(|r| r.step),
+                checkpoint: Some(step),
             });
         }
     }
     Ok(records)
+}
+
+/// Commits DC/AC's resume state (networks, optimizers, replay buffer, counters) as one step:
+/// a kill before the commit leaves the previous one.
+fn save_resume(
+    state_dir: &Path,
+    st: &ResumeState,
+    dcac: &Dcac,
+    replay: &TrajReplay,
+) -> Result<(), TrainError> {
+    let state_json = state_dir.join("state.json");
+    let text = serde_json::to_string(st).map_err(|e| run_err(&state_json, e))?;
+    crate::checkpoint::commit(state_dir, |stage: &Path| -> Result<(), TrainError> {
+        dcac.save_state(stage)?;
+        replay.save(&stage.join("replay.safetensors"))?;
+        write_atomic(&stage.join("state.json"), &text)
+    })
 }
 
 /// The config of an RLRD run folder.

@@ -1,7 +1,7 @@
 """Training from Python: `d3d.train` writes the run folder `d3d train` writes, weights equal bit
 for bit for every offline algorithm (one thread), and `d3d.train_online` the one of `d3d
-train-online` for TD3 and RLRD; Ctrl-C stops either with a checkpoint and `resume=True` goes on
-from there; bad arguments raise ValueError."""
+train-online` for TD3 and RLRD; Ctrl-C stops either with a checkpoint of the step it reached
+and `resume=True` goes on from there; bad arguments raise ValueError."""
 
 from __future__ import annotations
 
@@ -132,11 +132,12 @@ def test_ctrl_c_stops_online_training_and_resume_goes_on(tmp_path):
         f"train_online('td3', 'Hopper-v4', {str(out)!r}, threads=1, progress=False, "
         f"**{settings!r})", out / "checkpoints.jsonl", 60)
     assert stdout.strip() == "interrupted", (stdout, stderr)
-    last = json.loads((out / "checkpoints.jsonl").read_text().split()[-1])["step"]
-    assert "interrupted at step" in stderr and str(last) in stderr, stderr
+    assert "checkpoint saved there" in stderr, stderr
+    step = json.loads((out / "state" / "state.json").read_text())["step"]
+    assert f"interrupted at step {step}," in stderr, stderr
     r = d3d.train_online("td3", "Hopper-v4", out, resume=True, threads=1, progress=False,
-                         **dict(settings, steps=last + 200))
-    assert r["steps"] == last + 200, r
+                         **dict(settings, steps=step + 200))
+    assert r["steps"] == step + 200, r
 
 
 def test_train_online_bad_arguments_raise_value_error(tmp_path):

@@ -103,7 +103,9 @@ def train_online(
     ``reference`` or ``n-step``. TD3 only: ``save_replay`` writes every transition of the run
     as a D4RL dataset after training (medium-replay's recipe).
 
-    Ctrl-C stops the run, which keeps its last checkpoint, and raises KeyboardInterrupt.
+    Ctrl-C stops the run after the current step with its resume state saved there, and raises
+    KeyboardInterrupt; ``resume=True`` goes on from it (starting the episode in progress
+    afresh, as after any checkpoint).
     Returns ``out``, ``algo``, ``steps`` (the last checkpoint's step), ``checkpoints`` (one
     dict per saved policy: ``step``, ``file``, ``eval_return_mean``, ``eval_return_ci95``,
     ``eval_normalized``, ``eval_success_rate``), ``summary`` (the CLI's line) and ``replay``
