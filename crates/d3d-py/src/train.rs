@@ -107,8 +107,7 @@ pub fn train<'py>(
 /// `d3d train-online` does, and returns its checkpoints. Arguments left at None take the
 /// CLI's defaults; the ones of the other algorithm are refused. Ctrl-C stops the run with its
 /// resume state saved at the current step, then raises KeyboardInterrupt; `resume=True` goes
-/// on from it.
-/// The GIL is released while it trains.
+/// on from it. The GIL is released while it trains.
 #[pyfunction]
 #[pyo3(signature = (algo, env, out, steps=None, seed=0, resume=false, preset=None, config=None, drop_rate=None, random_delays=false, max_obs_delay=None, max_act_delay=None, start_steps=None, backup=None, eval_interval=None, eval_episodes=None, checkpoint_interval=None, use_contact_forces=None, save_replay=None, device="cpu", threads=None, progress=true))]
 #[allow(clippy::too_many_arguments)]
