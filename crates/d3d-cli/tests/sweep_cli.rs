@@ -191,6 +191,9 @@ fn sweep_runs_the_grid_then_skips_it() {
     assert!(png.starts_with(b"\x89PNG"));
     let svg = std::fs::read_to_string(out.join("fig-Hopper-v4-random.svg")).expect("svg");
     assert!(svg.contains("<svg") && svg.contains("D3D-iterative"));
+    // one table: no grid of them
+    assert!(!out.join("fig-grid.png").exists());
+    assert!(agg.get("figures").is_none(), "{agg}");
 
     // a second run skips every cell and still writes the results
     std::fs::remove_file(out.join("results.md")).expect("rm");

@@ -1,11 +1,13 @@
 //! Figures of normalized score (or return) vs drop rate, one line per method with its 95%
-//! confidence band, titled by task and dataset: the layout of the D3D paper's Fig. 4, drawn
-//! to PNG or SVG (plotters) with an embedded font, written atomically.
+//! confidence band, titled by task and dataset: the layout of the D3D paper's Fig. 4 (one
+//! chart) and Fig. 5 (a grid of them), drawn to PNG or SVG (plotters) with an embedded font,
+//! written atomically.
 
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
+use plotters::style::text_anchor;
 
 /// DejaVu Sans (free license), embedded so figures render the same everywhere.
 static FONT: &[u8] = include_bytes!(env!("D3D_FONT"));
@@ -56,16 +58,49 @@ fn y_range(series: &[Series]) -> (f64, f64, bool) {
     (lo, hi, lo > blo || hi < bhi)
 }
 
-fn draw<DB: DrawingBackend>(
-    root: DrawingArea<DB, plotters::coord::Shift>,
+/// One panel of a grid figure: a task and dataset's lines under its title.
+pub struct Panel {
+    pub title: String,
+    pub series: Vec<Series>,
+}
+
+/// `order`, then every other series label of `panels` in the order they first appear: a
+/// method's colour is its place here, the same in every panel.
+fn palette<'a>(order: &[&'a str], panels: &'a [Panel]) -> Vec<&'a str> {
+    let mut labels: Vec<&str> = order.to_vec();
+    for s in panels.iter().flat_map(|p| p.series.iter()) {
+        if !labels.contains(&s.label.as_str()) {
+            labels.push(&s.label);
+        }
+    }
+    labels
+}
+
+/// A grid's columns and rows for `n` panels in at most `cols` columns.
+fn grid_shape(n: usize, cols: usize) -> (usize, usize) {
+    let cols = n.clamp(1, cols.max(1));
+    (cols, n.div_ceil(cols).max(1))
+}
+
+/// The colour of the label at `slot` of a palette.
+fn color(slot: usize) -> RGBAColor {
+    let (r, g, b) = COLORS[slot % COLORS.len()];
+    RGBColor(r, g, b).to_rgba()
+}
+
+/// One chart of `series` in `area`, coloured by each label's place in `palette`, with its own
+/// legend unless a grid draws one for all panels.
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
     series: &[Series],
     title: &str,
     raw: bool,
+    palette: &[&str],
+    legend: bool,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
     let (lo, hi, cut) = y_range(series);
     let pad = ((hi - lo) * 0.08).max(1.0);
     let (lo, hi) = (lo - pad, hi + pad);
@@ -80,7 +115,7 @@ where
         .flat_map(|s| s.points.iter().map(|p| p.0))
         .fold(0.0f64, f64::max)
         .max(0.1);
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 26))
         .margin(18)
         .x_label_area_size(48)
@@ -96,8 +131,7 @@ where
         .draw()
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     for (i, s) in series.iter().enumerate() {
-        let (r, g, b) = COLORS[i % COLORS.len()];
-        let color = RGBColor(r, g, b).to_rgba();
+        let color = color(palette.iter().position(|l| *l == s.label).unwrap_or(i));
         let upper: Vec<(f64, f64)> = s
             .points
             .iter()
@@ -133,22 +167,153 @@ where
             )
             .map_err(|e| anyhow::anyhow!("{e}"))?;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 16))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    if legend {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 16))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
     Ok(())
+}
+
+/// A grid's title and, below it, one legend for all its panels, in one row.
+fn draw_header<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    title: &str,
+    palette: &[&str],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e}");
+    let (width, _) = area.dim_in_pixel();
+    let title_style = TextStyle::from(("sans-serif", 30).into_font()).pos(text_anchor::Pos::new(
+        text_anchor::HPos::Center,
+        text_anchor::VPos::Top,
+    ));
+    area.draw(&Text::new(title, (width as i32 / 2, 8), title_style))
+        .map_err(err)?;
+    let style = TextStyle::from(("sans-serif", 18).into_font()).pos(text_anchor::Pos::new(
+        text_anchor::HPos::Left,
+        text_anchor::VPos::Center,
+    ));
+    // each entry: 28 px of line and gap, its text, 24 px to the next; the row centred
+    let widths = palette
+        .iter()
+        .map(|l| {
+            let (w, _) = area.estimate_text_size(l, &style).map_err(err)?;
+            Ok(28 + w as i32 + 24)
+        })
+        .collect::<Result<Vec<i32>>>()?;
+    let mut x = (width as i32 - widths.iter().sum::<i32>()).max(0) / 2;
+    let y = 62;
+    for (slot, (label, w)) in palette.iter().zip(&widths).enumerate() {
+        area.draw(&PathElement::new(
+            vec![(x, y), (x + 22, y)],
+            color(slot).stroke_width(3),
+        ))
+        .map_err(err)?;
+        area.draw(&Text::new(*label, (x + 28, y), style.clone()))
+            .map_err(err)?;
+        x += w;
+    }
+    Ok(())
+}
+
+/// What a figure file holds: one chart, or a grid of panels (in at most so many columns)
+/// under a common title.
+enum Drawing<'a> {
+    One(&'a [Series], &'a str),
+    Grid {
+        panels: &'a [Panel],
+        title: &'a str,
+        cols: usize,
+        order: &'a [&'a str],
+    },
+}
+
+/// A single chart's size, a grid panel's, and the height of a grid's title and legend.
+const CHART: (u32, u32) = (960, 640);
+const PANEL: (u32, u32) = (640, 460);
+const GRID_HEADER: u32 = 84;
+
+impl Drawing<'_> {
+    fn size(&self) -> (u32, u32) {
+        match self {
+            Drawing::One(..) => CHART,
+            Drawing::Grid { panels, cols, .. } => {
+                let (cols, rows) = grid_shape(panels.len(), *cols);
+                (PANEL.0 * cols as u32, PANEL.1 * rows as u32 + GRID_HEADER)
+            }
+        }
+    }
+
+    fn render<DB: DrawingBackend>(
+        &self,
+        root: DrawingArea<DB, plotters::coord::Shift>,
+        raw: bool,
+    ) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e}"))?;
+        match self {
+            Drawing::One(series, title) => {
+                let labels: Vec<&str> = series.iter().map(|s| s.label.as_str()).collect();
+                draw_panel(&root, series, title, raw, &labels, true)?;
+            }
+            Drawing::Grid {
+                panels,
+                title,
+                cols,
+                order,
+            } => {
+                let (top, body) = root.split_vertically(GRID_HEADER);
+                let labels = palette(order, panels);
+                draw_header(&top, title, &labels)?;
+                let (cols, rows) = grid_shape(panels.len(), *cols);
+                for (panel, area) in panels.iter().zip(body.split_evenly((rows, cols))) {
+                    draw_panel(&area, &panel.series, &panel.title, raw, &labels, false)?;
+                }
+            }
+        }
+        root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    }
 }
 
 /// Draws `series` into `out` (the extension picks PNG or SVG), written to a temp file beside
 /// it and renamed into place; `raw` labels the y axis "return" instead of "normalized score".
 /// Errors name `--out FILE`.
 pub fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path) -> Result<()> {
+    write_drawing(&Drawing::One(series, title), raw, out)
+}
+
+/// Draws `panels` row by row in at most `cols` columns under `title` and one legend into
+/// `out`, as [`write_figure`] draws one chart; a method has one colour in every panel, and the
+/// legend lists the labels of `order` first.
+pub fn write_grid(
+    panels: &[Panel],
+    cols: usize,
+    order: &[&str],
+    title: &str,
+    raw: bool,
+    out: &Path,
+) -> Result<()> {
+    let grid = Drawing::Grid {
+        panels,
+        title,
+        cols,
+        order,
+    };
+    write_drawing(&grid, raw, out)
+}
+
+fn write_drawing(drawing: &Drawing, raw: bool, out: &Path) -> Result<()> {
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| anyhow::anyhow!("the embedded font is not a valid TrueType file"))?;
     let o = out.display().to_string();
@@ -164,20 +329,13 @@ pub fn write_figure(series: &[Series], title: &str, raw: bool, out: &Path) -> Re
     let tmp = target
         .temp(".tmp", &format!(".{}", ext.clone().unwrap_or_default()))
         .with_context(|| format!("--out {o}"))?;
-    let size = (960, 640);
+    let size = drawing.size();
     match ext.as_deref() {
-        Some("png") => draw(
+        Some("png") => drawing.render(
             BitMapBackend::new(tmp.path(), size).into_drawing_area(),
-            series,
-            title,
             raw,
         ),
-        Some("svg") => draw(
-            SVGBackend::new(tmp.path(), size).into_drawing_area(),
-            series,
-            title,
-            raw,
-        ),
+        Some("svg") => drawing.render(SVGBackend::new(tmp.path(), size).into_drawing_area(), raw),
         _ => bail!("--out {o}: the extension must be .png or .svg"),
     }
     .with_context(|| format!("--out {o}"))?;
@@ -217,5 +375,60 @@ mod tests {
         // one point without a band: just that point (`draw` pads the axis)
         let (lo, hi, cut) = y_range(&[series(&[(0.0, 0.0, 0.0)])]);
         assert_eq!((lo, hi, cut), (0.0, 0.0, false));
+    }
+
+    fn labelled(label: &str) -> Series {
+        Series {
+            label: label.into(),
+            points: vec![(0.0, 50.0, 5.0), (0.8, 20.0, 5.0)],
+        }
+    }
+
+    /// A method keeps its colour across panels, whichever methods a panel lacks; the panels
+    /// fill the columns row by row.
+    #[test]
+    fn grid_panels_share_colours_and_fill_three_columns() {
+        let panels = [
+            Panel {
+                title: "door — expert".into(),
+                series: vec![labelled("BC"), labelled("DeFog")],
+            },
+            Panel {
+                title: "door — cloned".into(),
+                series: vec![labelled("DT"), labelled("DeFog")],
+            },
+        ];
+        assert_eq!(palette(&[], &panels), ["BC", "DeFog", "DT"]);
+        assert_eq!(
+            palette(&["DT", "CQL"], &panels),
+            ["DT", "CQL", "BC", "DeFog"]
+        );
+        assert_eq!(grid_shape(1, 3), (1, 1));
+        assert_eq!(grid_shape(2, 3), (2, 1));
+        assert_eq!(grid_shape(6, 3), (3, 2));
+        assert_eq!(grid_shape(7, 3), (3, 3));
+        assert_eq!(grid_shape(4, 0), (1, 4));
+        let dir = tempfile::tempdir().expect("tmp");
+        let svg = dir.path().join("grid.svg");
+        write_grid(&panels, 3, &[], "fig5", false, &svg).expect("svg");
+        let text = std::fs::read_to_string(&svg).expect("read");
+        for title in [
+            "door — expert",
+            "door — cloned",
+            "fig5",
+            "BC",
+            "DeFog",
+            "DT",
+        ] {
+            assert!(text.contains(title), "{title} missing");
+        }
+        let png = dir.path().join("grid.png");
+        write_grid(&panels, 3, &[], "fig5", false, &png).expect("png");
+        let bytes = std::fs::read(&png).expect("read");
+        assert_eq!(&bytes[1..4], b"PNG");
+        // width 2 × 640 and height 460 + the title and legend's band, in the PNG header
+        let w = u32::from_be_bytes(bytes[16..20].try_into().expect("w"));
+        let h = u32::from_be_bytes(bytes[20..24].try_into().expect("h"));
+        assert_eq!((w, h), (1280, 544));
     }
 }

@@ -1,5 +1,6 @@
 //! The sweep's report from the typed results of its done cells: a table per task and dataset
-//! (mean and 95% CI over training seeds), `results.md`, `results.json` and a figure each.
+//! (mean and 95% CI over training seeds), `results.md`, `results.json`, a figure each and one
+//! of them all side by side.
 
 use anyhow::Result;
 use d3d_algos::{Algo, EvalReport};
@@ -7,7 +8,7 @@ use d3d_core::{mean_ci, SettingResult};
 use serde::Serialize;
 
 use crate::cells::*;
-use crate::figure::{write_figure, Series};
+use crate::figure::{write_figure, write_grid, Panel, Series};
 use crate::spec::*;
 
 #[derive(Serialize)]
@@ -16,6 +17,9 @@ pub(crate) struct Report {
     pub(crate) drop_rates: Vec<f64>,
     pub(crate) episodes: usize,
     pub(crate) eval_seed: u64,
+    /// Every table's figure side by side (`fig-grid.{png,svg}`), where there are two or more.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub(crate) figures: Vec<String>,
     pub(crate) tables: Vec<ResultTable>,
 }
 
@@ -169,6 +173,7 @@ pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
             });
         }
     }
+    let mut panels = Vec::new();
     for t in &mut tables {
         let series: Vec<Series> = t
             .methods
@@ -198,12 +203,49 @@ pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
             write_figure(&series, &title, t.score == "return", &sw.out.join(&name))?;
             t.figures.push(name);
         }
+        panels.push((
+            (t.env.clone(), t.dataset.clone()),
+            t.score == "return",
+            Panel { title, series },
+        ));
+    }
+    // all tables side by side, where they share a y axis's meaning
+    let mut figures = Vec::new();
+    let raw = panels.first().is_some_and(|(_, r, _)| *r);
+    if panels.len() > 1 && panels.iter().all(|(_, r, _)| *r == raw) {
+        let keys: Vec<(String, Option<String>)> = panels.iter().map(|(k, ..)| k.clone()).collect();
+        let (order, cols) = grid_layout(&keys);
+        let mut panels: Vec<Option<Panel>> = panels.into_iter().map(|(.., p)| Some(p)).collect();
+        let panels: Vec<Panel> = order.iter().filter_map(|&i| panels[i].take()).collect();
+        // the legend in the tables' method order, of the methods with results
+        let mut legend: Vec<&str> = Vec::new();
+        for m in tables.iter().flat_map(|t| t.methods.iter()) {
+            let drawn = panels
+                .iter()
+                .any(|p| p.series.iter().any(|s| s.label == m.method));
+            if drawn && !legend.contains(&m.method.as_str()) {
+                legend.push(&m.method);
+            }
+        }
+        let name = std::path::Path::new(&sw.file)
+            .file_stem()
+            .map_or_else(|| sw.file.clone(), |s| s.to_string_lossy().into_owned());
+        let title = format!(
+            "{name}: {} under frame drops",
+            if raw { "return" } else { "normalized score" }
+        );
+        for ext in ["png", "svg"] {
+            let file = format!("fig-grid.{ext}");
+            write_grid(&panels, cols, &legend, &title, raw, &sw.out.join(&file))?;
+            figures.push(file);
+        }
     }
     let report = Report {
         config: sw.file.clone(),
         drop_rates: sw.drop_rates.clone(),
         episodes: sw.episodes,
         eval_seed: sw.eval_seed,
+        figures,
         tables,
     };
     crate::write_atomic(
@@ -212,6 +254,40 @@ pub(crate) fn report(sw: &Sweep, cells: &[Cell]) -> Result<Report> {
     )?;
     crate::write_atomic(&sw.out.join("results.md"), markdown(&report).as_bytes())?;
     Ok(report)
+}
+
+/// The order and column count of a grid of tables given as (task, dataset): a task per column
+/// and a dataset per row (the paper's Fig. 5) where every task has the same datasets and there
+/// are at most four tasks, the datasets in the first task's order; else the tables' own order
+/// in three columns.
+fn grid_layout(keys: &[(String, Option<String>)]) -> (Vec<usize>, usize) {
+    let mut envs: Vec<&str> = Vec::new();
+    let mut datasets: Vec<Option<&str>> = Vec::new();
+    for (e, d) in keys {
+        if !envs.contains(&e.as_str()) {
+            envs.push(e);
+        }
+        if !datasets.contains(&d.as_deref()) {
+            datasets.push(d.as_deref());
+        }
+    }
+    let find = |e: &str, d: Option<&str>| {
+        keys.iter()
+            .position(|(ke, kd)| ke == e && kd.as_deref() == d)
+    };
+    let full = keys.len() == envs.len() * datasets.len()
+        && envs
+            .iter()
+            .all(|e| datasets.iter().all(|d| find(e, *d).is_some()));
+    if full && envs.len() <= 4 && datasets.len() > 1 {
+        let order = datasets
+            .iter()
+            .flat_map(|d| envs.iter().filter_map(move |e| find(e, *d)))
+            .collect();
+        (order, envs.len())
+    } else {
+        ((0..keys.len()).collect(), 3)
+    }
 }
 
 /// The cells and results with each seed's per-rate cells (`train_drop = "per-rate"`) taken
@@ -256,6 +332,9 @@ pub(crate) fn markdown(r: &Report) -> String {
          each dataset's table. Written by `d3d sweep`.\n",
         r.config, r.episodes, r.eval_seed
     );
+    if let Some(png) = r.figures.iter().find(|f| f.ends_with(".png")) {
+        s += &format!("\n![every table side by side]({png})\n");
+    }
     for t in &r.tables {
         let title = match &t.dataset {
             Some(d) => format!("{} — {d}", t.env),
@@ -356,6 +435,7 @@ mod tests {
             drop_rates: vec![0.0, 0.5],
             episodes: 10,
             eval_seed: 0,
+            figures: Vec::new(),
             tables: vec![ResultTable {
                 env: "AdroitHandPen-v2".into(),
                 dataset: Some("expert".into()),
@@ -383,6 +463,28 @@ mod tests {
                 }],
             }],
         }
+    }
+
+    /// Tables of every task × dataset pair make a grid with a task per column and a dataset
+    /// per row; others keep their order in three columns.
+    #[test]
+    fn grid_puts_tasks_in_columns_and_datasets_in_rows() {
+        let key = |e: &str, d: &str| (e.to_string(), Some(d.to_string()));
+        let full = [
+            key("door", "cloned"),
+            key("door", "expert"),
+            key("pen", "cloned"),
+            key("pen", "expert"),
+            key("relocate", "cloned"),
+            key("relocate", "expert"),
+        ];
+        assert_eq!(grid_layout(&full), (vec![0, 2, 4, 1, 3, 5], 3));
+        let ragged = [
+            key("hopper", "expert"),
+            key("hopper", "medium"),
+            key("walker", "expert"),
+        ];
+        assert_eq!(grid_layout(&ragged), (vec![0, 1, 2], 3));
     }
 
     /// Adroit tables get a success-rate table beside the scores; others do not.
