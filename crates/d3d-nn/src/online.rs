@@ -322,6 +322,14 @@ pub fn train_td3<E: Env>(
                 };
             }
         }
+        // the resume state of this step, for a checkpoint or a stop
+        let resume_state = || ResumeState {
+            step,
+            updates: td3.updates,
+            episodes,
+            rng: rng.clone(),
+            replay_since,
+        };
         if step.is_multiple_of(cfg.eval_interval.max(1)) || step == cfg.steps {
             let envs = (0..cfg.eval_episodes.max(1))
                 .map(|_| make_env())
@@ -389,14 +397,7 @@ pub fn train_td3<E: Env>(
                 records.push(rec);
                 // resume state last, committed as one step: a kill before the commit resumes
                 // from the previous one
-                let st = ResumeState {
-                    step,
-                    updates: td3.updates,
-                    episodes,
-                    rng: rng.clone(),
-                    replay_since,
-                };
-                save_resume(&state_dir, &st, &td3, &buffer)?;
+                save_resume(&state_dir, &resume_state(), &td3, &buffer)?;
                 saved_at = step;
             }
         }
@@ -408,14 +409,7 @@ pub fn train_td3<E: Env>(
         // checkpoint
         if on_progress(&progress).is_break() && step < cfg.steps {
             if saved_at != step {
-                let st = ResumeState {
-                    step,
-                    updates: td3.updates,
-                    episodes,
-                    rng: rng.clone(),
-                    replay_since,
-                };
-                save_resume(&state_dir, &st, &td3, &buffer)?;
+                save_resume(&state_dir, &resume_state(), &td3, &buffer)?;
             }
             return Err(TrainError::Interrupted {
                 step,

@@ -1149,6 +1149,13 @@ pub fn train_rlrd<E: Env>(
                 losses = dcac.update(&batch, &eps)?;
             }
         }
+        // the resume state of this step, for a checkpoint or a stop
+        let resume_state = || ResumeState {
+            step,
+            updates: dcac.updates,
+            episodes,
+            rng: rng.clone(),
+        };
         if step.is_multiple_of(cfg.eval_interval) || step == cfg.steps {
             let mut envs = (0..cfg.eval_episodes)
                 .map(|_| {
@@ -1198,13 +1205,7 @@ pub fn train_rlrd<E: Env>(
                     &serde_json::to_value(&rec).map_err(|e| run_err(&ckpts, e))?,
                 )?;
                 records.push(rec);
-                let st = ResumeState {
-                    step,
-                    updates: dcac.updates,
-                    episodes,
-                    rng: rng.clone(),
-                };
-                save_resume(&state_dir, &st, &dcac, &replay)?;
+                save_resume(&state_dir, &resume_state(), &dcac, &replay)?;
                 saved_at = step;
             }
         }
@@ -1218,13 +1219,7 @@ pub fn train_rlrd<E: Env>(
         // checkpoint
         if flow.is_break() && step < cfg.steps {
             if saved_at != step {
-                let st = ResumeState {
-                    step,
-                    updates: dcac.updates,
-                    episodes,
-                    rng: rng.clone(),
-                };
-                save_resume(&state_dir, &st, &dcac, &replay)?;
+                save_resume(&state_dir, &resume_state(), &dcac, &replay)?;
             }
             return Err(TrainError::Interrupted {
                 step,
