@@ -1,7 +1,8 @@
 //! Online training from arguments: what `d3d train-online` and Python's `d3d.train_online`
 //! ask for. TD3 (d3d-nn `online`) and RLRD's DC/AC (d3d-nn `rlrd`) train in the task itself,
 //! evaluate at intervals and save a policy and the resume state at fixed intervals
-//! (`checkpoints.jsonl`), so a stopped run resumes from its last checkpoint.
+//! (`checkpoints.jsonl`); a run stopped by its progress callback saves the resume state of
+//! the step it reached, and resumes from there.
 
 use std::collections::BTreeMap;
 use std::ops::ControlFlow;
