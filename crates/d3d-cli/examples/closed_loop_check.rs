@@ -1,5 +1,6 @@
-//! Diagnostic: a trained D3D run in closed loop (μ = 0), measured against the env's frozen TD3
-//! expert at the states the run itself visits, where `plan_check` only sees dataset windows.
+//! Diagnostic: a trained D3D run in closed loop (μ = 0), measured against the env's frozen
+//! expert (the shipped TD3 expert; on the Adroit tasks the DAPG policy's mean action) at the
+//! states the run itself visits, where `plan_check` only sees dataset windows.
 //! At each step a twin env is set to the current state and stepped with the expert's action,
 //! giving the expert's next state s'_e; then, in the model's normalized space:
 //!   plan→actual  the planned s_{t+1} against the state the run's action reached (does f_φ's
@@ -20,7 +21,39 @@ use d3d_core::planning::{D3dAgent, Planner};
 use d3d_core::{Agent, EnvError, Estimation};
 use d3d_mujoco::EnvOptions;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
+use d3d_nn::dapg::{self, DapgPolicy};
 use d3d_nn::policy::ActorPolicy;
+
+/// The reference policy: the shipped TD3 expert, or the Adroit task's DAPG mean action.
+enum Expert {
+    Td3(ActorPolicy),
+    Dapg(DapgPolicy),
+}
+
+impl Expert {
+    fn load(env_id: &str) -> anyhow::Result<Self> {
+        let level = if env_id.starts_with("AdroitHand") {
+            "dapg"
+        } else {
+            "expert"
+        };
+        let path = d3d_algos::policies::resolve_policy(level, env_id)?
+            .into_path()
+            .ok_or_else(|| anyhow::anyhow!("no expert policy for {env_id}"))?;
+        Ok(if level == "dapg" {
+            Self::Dapg(DapgPolicy::load(&path)?)
+        } else {
+            Self::Td3(ActorPolicy::load(&path, tch::Device::Cpu)?)
+        })
+    }
+
+    fn act(&self, obs: &[f64], low: &[f32], high: &[f32]) -> anyhow::Result<Vec<f32>> {
+        Ok(match self {
+            Self::Td3(p) => p.act_batch(&[obs.to_vec()])?.remove(0),
+            Self::Dapg(p) => dapg::clipped(&p.mean(obs)?, low, high),
+        })
+    }
+}
 
 /// The run's planner, recording the pair its last `inverse` call acted on, and acting on an
 /// injected s_{t+1} when one is set.
@@ -113,10 +146,7 @@ fn main() -> anyhow::Result<()> {
     let mut env = d3d_mujoco::make(&env_id, &EnvOptions::default())?;
     let mut twin = d3d_mujoco::make(&env_id, &EnvOptions::default())?;
     let spec = env.spec().clone();
-    let expert_path = d3d_algos::policies::resolve_policy("expert", &env_id)?
-        .into_path()
-        .ok_or_else(|| anyhow::anyhow!("no expert policy for {env_id}"))?;
-    let expert = ActorPolicy::load(&expert_path, tch::Device::Cpu)?;
+    let expert = Expert::load(&env_id)?;
     let mut planner = DiffusionPlanner::new(model);
     planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
     let samples: usize = std::env::var("CLOSED_LOOP_SAMPLES").map_or(Ok(1), |v| v.parse())?;
@@ -157,10 +187,15 @@ fn main() -> anyhow::Result<()> {
     println!("{env_id}, run {}, mode {mode}", run.display());
     for ep in 0..episodes {
         let mut obs = env.reset(Some(ep))?;
+        // a reset arms the twin's step (Adroit refuses a step before one); set_state then
+        // places it at each step
+        twin.reset(Some(ep))?;
         agent.reset(&[ep], std::slice::from_ref(&obs))?;
         let (mut ret, mut rows, mut fell) = (0.0, Vec::new(), false);
+        // Adroit: the steps whose info["success"] is set
+        let mut success_steps = None;
         for _ in 0..spec.max_episode_steps {
-            let a_e = expert.act_batch(std::slice::from_ref(&obs))?.remove(0);
+            let a_e = expert.act(&obs, &spec.action_low, &spec.action_high)?;
             twin.set_state(&env.get_state())?;
             let s_e = twin.step(&a_e)?.obs;
             agent.planner.inject = (mode == "inverse-expert").then(|| s_e.clone());
@@ -170,6 +205,9 @@ fn main() -> anyhow::Result<()> {
             };
             let step = env.step(&a)?;
             ret += step.reward;
+            if let Some(s) = step.success {
+                *success_steps.get_or_insert(0) += usize::from(s);
+            }
             let planned = agent
                 .planner
                 .last_next
@@ -203,8 +241,9 @@ fn main() -> anyhow::Result<()> {
         }
         let len = rows.len();
         println!(
-            "episode {ep}: {len} steps, return {ret:.1}{}",
-            if fell { ", fell" } else { "" }
+            "episode {ep}: {len} steps, return {ret:.1}{}{}",
+            if fell { ", fell" } else { "" },
+            success_steps.map_or(String::new(), |n| format!(", {n} success steps"))
         );
         for (t, r) in rows.iter().enumerate() {
             if blocks.len() <= t / block {
