@@ -17,6 +17,9 @@
 //! expert (the reference). Episode seeds are 0, 1, ...; the sampler is seeded with 0.
 //! `CLOSED_LOOP_SAMPLES=n` acts on the mean of n plans per decision (is the plan's error its
 //! sampling noise or its bias).
+//! `CLOSED_LOOP_EXPERT_DIMS=8-29` (ranges and single dims, comma-separated) takes those action
+//! dimensions from the expert and the rest from the run (which dimensions' errors cost the
+//! task; e.g. a hand's fingers against its arm).
 use d3d_core::planning::{D3dAgent, Planner};
 use d3d_core::{Agent, EnvError, Estimation};
 use d3d_mujoco::EnvOptions;
@@ -131,6 +134,21 @@ impl Acc {
     }
 }
 
+/// `a-b,c,...` (inclusive ranges and single dims), each below `n`.
+fn dim_list(v: &str, n: usize) -> anyhow::Result<Vec<usize>> {
+    let mut dims = Vec::new();
+    for part in v.split(',').filter(|p| !p.is_empty()) {
+        let (a, b) = part.split_once('-').unwrap_or((part, part));
+        let (a, b): (usize, usize) = (a.trim().parse()?, b.trim().parse()?);
+        anyhow::ensure!(
+            a <= b && b < n,
+            "CLOSED_LOOP_EXPERT_DIMS: `{part}` is not a range inside 0..{n}"
+        );
+        dims.extend(a..=b);
+    }
+    Ok(dims)
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let run = std::path::Path::new(args.get(1).ok_or_else(|| anyhow::anyhow!("RUN_DIR"))?);
@@ -149,6 +167,10 @@ fn main() -> anyhow::Result<()> {
     let expert = Expert::load(&env_id)?;
     let mut planner = DiffusionPlanner::new(model);
     planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
+    let expert_dims = match std::env::var("CLOSED_LOOP_EXPERT_DIMS") {
+        Ok(v) => dim_list(&v, spec.act_dim)?,
+        Err(_) => Vec::new(),
+    };
     let samples: usize = std::env::var("CLOSED_LOOP_SAMPLES").map_or(Ok(1), |v| v.parse())?;
     anyhow::ensure!(
         samples >= 1,
@@ -199,10 +221,13 @@ fn main() -> anyhow::Result<()> {
             twin.set_state(&env.get_state())?;
             let s_e = twin.step(&a_e)?.obs;
             agent.planner.inject = (mode == "inverse-expert").then(|| s_e.clone());
-            let a = match mode {
+            let mut a = match mode {
                 "expert" => a_e.clone(),
                 _ => agent.act(&[Some(obs.clone())], &[0.0], &[true])?.remove(0),
             };
+            for &j in &expert_dims {
+                a[j] = a_e[j];
+            }
             let step = env.step(&a)?;
             ret += step.reward;
             if let Some(s) = step.success {
