@@ -27,6 +27,11 @@ fn main() -> anyhow::Result<()> {
     let (ds, _) = d3d_data::read_any(path)?;
     let (d, m) = (ds.obs_dim, ds.act_dim);
     let episodes = ds.episodes();
+    anyhow::ensure!(
+        episodes.len() >= 2,
+        "{path}: {} episode(s); the check holds out whole episodes and needs 2 or more",
+        episodes.len()
+    );
     let split = episodes.len() - (episodes.len() / 10).max(1);
     let state = |i: usize| &ds.observations[i * d..(i + 1) * d];
     // z-scoring from the training episodes' states
