@@ -35,18 +35,16 @@ enum Expert {
 
 impl Expert {
     fn load(env_id: &str) -> anyhow::Result<Self> {
+        use d3d_algos::policies::{resolve_policy, PolicyChoice};
         let level = if env_id.starts_with("AdroitHand") {
             "dapg"
         } else {
             "expert"
         };
-        let path = d3d_algos::policies::resolve_policy(level, env_id)?
-            .into_path()
-            .ok_or_else(|| anyhow::anyhow!("no expert policy for {env_id}"))?;
-        Ok(if level == "dapg" {
-            Self::Dapg(DapgPolicy::load(&path)?)
-        } else {
-            Self::Td3(ActorPolicy::load(&path, tch::Device::Cpu)?)
+        Ok(match resolve_policy(level, env_id)? {
+            PolicyChoice::Dapg { path, .. } => Self::Dapg(DapgPolicy::load(&path)?),
+            PolicyChoice::File(path) => Self::Td3(ActorPolicy::load(&path, tch::Device::Cpu)?),
+            PolicyChoice::Random => anyhow::bail!("no expert policy for {env_id}"),
         })
     }
 

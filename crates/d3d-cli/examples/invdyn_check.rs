@@ -10,6 +10,7 @@
 //!
 //! Before an episode's first state the first state is repeated. Net: Linear layers of 256
 //! units (`INVDYN_CHECK_HIDDEN`), 3 of them, ReLU; batch 256, lr 1e-3, seed 0.
+use d3d_core::sequence::{Normalizer, NormalizerKind};
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
@@ -34,23 +35,12 @@ fn main() -> anyhow::Result<()> {
     );
     let split = episodes.len() - (episodes.len() / 10).max(1);
     let state = |i: usize| &ds.observations[i * d..(i + 1) * d];
-    // z-scoring from the training episodes' states
-    let (mut mean, mut sq, mut n) = (vec![0.0f64; d], vec![0.0f64; d], 0.0);
-    for e in &episodes[..split] {
-        for i in e.start..e.end {
-            for (j, x) in state(i).iter().enumerate() {
-                mean[j] += f64::from(*x);
-                sq[j] += f64::from(*x).powi(2);
-            }
-            n += 1.0;
-        }
-    }
-    let std: Vec<f64> = (0..d)
-        .map(|j| {
-            mean[j] /= n;
-            (sq[j] / n - mean[j].powi(2)).max(0.0).sqrt().max(1e-6)
-        })
-        .collect();
+    // z-scoring fitted on the training episodes' states (the first rows of the file)
+    let norm = Normalizer::fit(
+        NormalizerKind::Gaussian,
+        &ds.observations[..episodes[split].start * d],
+        d,
+    );
     println!(
         "{path}: {} episodes ({} held out), obs {d}, act {m}, {steps} steps per K",
         episodes.len(),
@@ -58,29 +48,25 @@ fn main() -> anyhow::Result<()> {
     );
     for &k in &ks {
         // rows [s_{t-k}, ..., s_t, s_{t+1}] and a_t, pairs inside an episode only
+        let w = ((k + 2) * d) as i64;
         let rows = |eps: &[d3d_core::dataset::Episode]| {
             let (mut x, mut y) = (Vec::new(), Vec::new());
             for e in eps {
                 for t in e.start..e.end.saturating_sub(1) {
-                    for back in (0..=k).rev() {
-                        let i = t.saturating_sub(back).max(e.start);
+                    let past = (0..=k)
+                        .rev()
+                        .map(|back| t.saturating_sub(back).max(e.start));
+                    for i in past.chain([t + 1]) {
                         x.extend(
                             state(i)
                                 .iter()
                                 .enumerate()
-                                .map(|(j, v)| ((f64::from(*v) - mean[j]) / std[j]) as f32),
+                                .map(|(j, v)| norm.normalize_one(j, f64::from(*v)) as f32),
                         );
                     }
-                    x.extend(
-                        state(t + 1)
-                            .iter()
-                            .enumerate()
-                            .map(|(j, v)| ((f64::from(*v) - mean[j]) / std[j]) as f32),
-                    );
                     y.extend_from_slice(&ds.actions[t * m..(t + 1) * m]);
                 }
             }
-            let w = ((k + 2) * d) as i64;
             let rows = (y.len() / m) as i64;
             (
                 Tensor::from_slice(&x).view([rows, w]),
@@ -91,7 +77,6 @@ fn main() -> anyhow::Result<()> {
         let (xv, yv) = rows(&episodes[split..]);
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
-        let w = ((k + 2) * d) as i64;
         let net = nn::seq()
             .add(nn::linear(vs.root() / "l0", w, hidden, Default::default()))
             .add_fn(|x| x.relu())
@@ -118,20 +103,8 @@ fn main() -> anyhow::Result<()> {
                 .mse_loss(&yt.index_select(0, &idx), tch::Reduction::Mean);
             opt.backward_step(&loss);
         }
-        let eval = |x: &Tensor, y: &Tensor| {
-            tch::no_grad(|| net.forward(x).mse_loss(y, tch::Reduction::Mean)).double_value(&[])
-        };
-        let baseline = (&yv - yt.mean_dim(0, true, Kind::Float))
-            .square()
-            .mean(Kind::Float)
-            .double_value(&[]);
-        println!(
-            "K = {k}: held-out action MSE {:.5} (train {:.5}; mean action {baseline:.5}) in {:.0} s",
-            eval(&xv, &yv),
-            eval(&xt, &yt),
-            start.elapsed().as_secs_f64()
-        );
-        // per action dimension: held-out MSE, and the share of the mean action's it leaves
+        // per action dimension: held-out MSE, and that of the training mean action; the
+        // overall figures are their means (every dimension has the same rows)
         let per_dim = |p: &Tensor| -> Vec<f64> {
             Vec::<f64>::try_from(
                 (p - &yv)
@@ -143,6 +116,15 @@ fn main() -> anyhow::Result<()> {
         };
         let err = per_dim(&tch::no_grad(|| net.forward(&xv)));
         let base = per_dim(&yt.mean_dim(0, true, Kind::Float).expand_as(&yv));
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let train = tch::no_grad(|| net.forward(&xt).mse_loss(&yt, tch::Reduction::Mean));
+        println!(
+            "K = {k}: held-out action MSE {:.5} (train {:.5}; mean action {:.5}) in {:.0} s",
+            mean(&err),
+            train.double_value(&[]),
+            mean(&base),
+            start.elapsed().as_secs_f64()
+        );
         let dims: Vec<String> = err
             .iter()
             .zip(&base)
