@@ -1,6 +1,6 @@
 //! Diagnostic: how well a dataset's actions can be recovered from its states, by an inverse
 //! dynamics MLP fed the K states before s_t too: f(s_{t-K}, ..., s_t, s_{t+1}) -> a_t
-//! (f_φ is K = 0). Trains one fresh net per K on the same pairs (inputs z-scored with the
+//! (f_φ is K = 0). Trains one fresh net per K on the same pairs (inputs normalized with the
 //! training split's statistics, raw actions, Adam), then prints the held-out action MSE (the
 //! last 10% of episodes) with the MSE of predicting the mean action. A K > 0 far below K = 0
 //! says s_t and s_{t+1} leave the action undetermined (observations without velocities, as
@@ -9,10 +9,23 @@
 //!   cargo run --release -p d3d-cli --example invdyn_check -- DATASET.hdf5 [STEPS [K,K,...]]
 //!
 //! Before an episode's first state the first state is repeated. Net: Linear layers of 256
-//! units (`INVDYN_CHECK_HIDDEN`), 3 of them, ReLU; batch 256, lr 1e-3, seed 0.
+//! units (`INVDYN_CHECK_HIDDEN`), 3 of them, ReLU; batch 256, lr 1e-3, seed 0
+//! (`INVDYN_CHECK_SEED`); `INVDYN_CHECK_DECAY=1` decays the lr linearly to 0 over the steps;
+//! `INVDYN_CHECK_NORMALIZER=cdf` or `limits` maps the inputs as D3D's `normalizer` key does
+//! (default `gaussian`: z-scores).
+//!
+//! `INVDYN_CHECK_EPISODES=n` then runs each K's net in closed loop (μ = 0, episode seeds 0, 1,
+//! ...) on the env the dataset was collected in, as `closed_loop_check`'s `inverse-expert`: a
+//! twin env stepped with the frozen expert's action gives s'_e, and the net acts on the states
+//! it visited and s'_e. Does the lower action error of a K make f alone do the task.
 use d3d_core::sequence::{Normalizer, NormalizerKind};
+use d3d_core::MetaValue;
+use d3d_mujoco::EnvOptions;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
+#[path = "common/expert.rs"]
+mod expert;
+use expert::Expert;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -25,6 +38,15 @@ fn main() -> anyhow::Result<()> {
         .map(str::parse)
         .collect::<Result<_, _>>()?;
     let hidden: i64 = std::env::var("INVDYN_CHECK_HIDDEN").map_or(Ok(256), |v| v.parse())?;
+    let seed: i64 = std::env::var("INVDYN_CHECK_SEED").map_or(Ok(0), |v| v.parse())?;
+    let decay = std::env::var("INVDYN_CHECK_DECAY").is_ok_and(|v| v == "1");
+    let kind = match std::env::var("INVDYN_CHECK_NORMALIZER").as_deref() {
+        Err(_) | Ok("gaussian") => NormalizerKind::Gaussian,
+        Ok("cdf") => NormalizerKind::Cdf,
+        Ok("limits") => NormalizerKind::Limits,
+        Ok(v) => anyhow::bail!("INVDYN_CHECK_NORMALIZER: cdf, gaussian or limits, not {v}"),
+    };
+    let loop_episodes: u64 = std::env::var("INVDYN_CHECK_EPISODES").map_or(Ok(0), |v| v.parse())?;
     let (ds, _) = d3d_data::read_any(path)?;
     let (d, m) = (ds.obs_dim, ds.act_dim);
     let episodes = ds.episodes();
@@ -35,12 +57,8 @@ fn main() -> anyhow::Result<()> {
     );
     let split = episodes.len() - (episodes.len() / 10).max(1);
     let state = |i: usize| &ds.observations[i * d..(i + 1) * d];
-    // z-scoring fitted on the training episodes' states (the first rows of the file)
-    let norm = Normalizer::fit(
-        NormalizerKind::Gaussian,
-        &ds.observations[..episodes[split].start * d],
-        d,
-    );
+    // the normalizer fitted on the training episodes' states (the first rows of the file)
+    let norm = Normalizer::fit(kind, &ds.observations[..episodes[split].start * d], d);
     println!(
         "{path}: {} episodes ({} held out), obs {d}, act {m}, {steps} steps per K",
         episodes.len(),
@@ -75,7 +93,7 @@ fn main() -> anyhow::Result<()> {
         };
         let (xt, yt) = rows(&episodes[..split]);
         let (xv, yv) = rows(&episodes[split..]);
-        tch::manual_seed(0);
+        tch::manual_seed(seed);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = nn::seq()
             .add(nn::linear(vs.root() / "l0", w, hidden, Default::default()))
@@ -96,7 +114,10 @@ fn main() -> anyhow::Result<()> {
         let mut opt = nn::Adam::default().build(&vs, 1e-3)?;
         let rows = xt.size()[0];
         let start = std::time::Instant::now();
-        for _ in 0..steps {
+        for i in 0..steps {
+            if decay {
+                opt.set_lr(1e-3 * (1.0 - i as f64 / steps as f64));
+            }
             let idx = Tensor::randint(rows, [256], (Kind::Int64, Device::Cpu));
             let loss = net
                 .forward(&xt.index_select(0, &idx))
@@ -135,6 +156,90 @@ fn main() -> anyhow::Result<()> {
             "  per dim (MSE/share of the mean action's): {}",
             dims.join(" ")
         );
+        if loop_episodes > 0 {
+            let env_id = match ds.metadata.get("env") {
+                Some(MetaValue::Str(e)) => e.clone(),
+                _ => anyhow::bail!("{path}: no metadata/env, so no env for the closed loop"),
+            };
+            closed_loop(&env_id, loop_episodes, k, &norm, &|x: &[f32]| {
+                let x = Tensor::from_slice(x).view([1, w]);
+                Vec::<f32>::try_from(tch::no_grad(|| net.forward(&x)).view([-1]))
+                    .map_err(anyhow::Error::from)
+            })?;
+        }
     }
+    Ok(())
+}
+
+/// `loop_episodes` episodes of `f(s_{t-k}, ..., s_t, s'_e)` in `env_id`, s'_e the state the
+/// frozen expert's action reaches from s_t; prints each episode's return (and success steps on
+/// Adroit) and the count of successes (success on > 25 steps, pen > 20, as `d3d eval`).
+fn closed_loop(
+    env_id: &str,
+    loop_episodes: u64,
+    k: usize,
+    norm: &Normalizer,
+    f: &dyn Fn(&[f32]) -> anyhow::Result<Vec<f32>>,
+) -> anyhow::Result<()> {
+    let mut env = d3d_mujoco::make(env_id, &EnvOptions::default())?;
+    let mut twin = d3d_mujoco::make(env_id, &EnvOptions::default())?;
+    let spec = env.spec().clone();
+    let expert = Expert::load(env_id)?;
+    let need = if env_id.starts_with("AdroitHandPen") {
+        20
+    } else {
+        25
+    };
+    let (mut wins, mut returns) = (0, Vec::new());
+    for ep in 0..loop_episodes {
+        let mut obs = env.reset(Some(ep))?;
+        // a reset arms the twin's step (Adroit refuses a step before one)
+        twin.reset(Some(ep))?;
+        // s_{t-k}, ..., s_t, the first state repeated before the episode's start
+        let mut hist = vec![obs.clone(); k + 1];
+        let (mut ret, mut success) = (0.0, None);
+        for _ in 0..spec.max_episode_steps {
+            let a_e = expert.act(&obs, &spec.action_low, &spec.action_high)?;
+            twin.set_state(&env.get_state())?;
+            let s_e = twin.step(&a_e)?.obs;
+            let x: Vec<f32> = hist
+                .iter()
+                .chain([&s_e])
+                .flat_map(|s| {
+                    s.iter()
+                        .enumerate()
+                        .map(|(j, v)| norm.normalize_one(j, *v) as f32)
+                })
+                .collect();
+            let a: Vec<f32> = f(&x)?
+                .iter()
+                .zip(spec.action_low.iter().zip(&spec.action_high))
+                .map(|(a, (lo, hi))| a.clamp(*lo, *hi))
+                .collect();
+            let step = env.step(&a)?;
+            ret += step.reward;
+            if let Some(s) = step.success {
+                *success.get_or_insert(0) += usize::from(s);
+            }
+            obs = step.obs;
+            hist.remove(0);
+            hist.push(obs.clone());
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        wins += usize::from(success.is_some_and(|n| n > need));
+        returns.push(ret);
+        println!(
+            "  closed loop, episode {ep}: return {ret:.1}{}",
+            success.map_or(String::new(), |n| format!(", {n} success steps"))
+        );
+    }
+    println!(
+        "  closed loop (f on the expert's next state), K = {k}: mean return {:.1}, {wins} of {} \
+         episodes a success",
+        returns.iter().sum::<f64>() / returns.len().max(1) as f64,
+        returns.len()
+    );
     Ok(())
 }
