@@ -58,7 +58,16 @@ fn main() -> anyhow::Result<()> {
     let split = episodes.len() - (episodes.len() / 10).max(1);
     let state = |i: usize| &ds.observations[i * d..(i + 1) * d];
     // the normalizer fitted on the training episodes' states (the first rows of the file)
-    let norm = Normalizer::fit(kind, &ds.observations[..episodes[split].start * d], d);
+    let train_obs = &ds.observations[..episodes[split].start * d];
+    let norm = Normalizer::fit(kind, train_obs, d);
+    // per state dim, the largest |normalized value| of the training states: the closed loop
+    // reports the inputs that go past it
+    let mut seen = vec![0.0f64; d];
+    for row in train_obs.chunks(d) {
+        for (j, v) in row.iter().enumerate() {
+            seen[j] = seen[j].max(norm.normalize_one(j, f64::from(*v)).abs());
+        }
+    }
     println!(
         "{path}: {} episodes ({} held out), obs {d}, act {m}, {steps} steps per K",
         episodes.len(),
@@ -161,7 +170,7 @@ fn main() -> anyhow::Result<()> {
                 Some(MetaValue::Str(e)) => e.clone(),
                 _ => anyhow::bail!("{path}: no metadata/env, so no env for the closed loop"),
             };
-            closed_loop(&env_id, loop_episodes, k, &norm, &|x: &[f32]| {
+            closed_loop(&env_id, loop_episodes, k, &norm, &seen, &|x: &[f32]| {
                 let x = Tensor::from_slice(x).view([1, w]);
                 Vec::<f32>::try_from(tch::no_grad(|| net.forward(&x)).view([-1]))
                     .map_err(anyhow::Error::from)
@@ -173,12 +182,14 @@ fn main() -> anyhow::Result<()> {
 
 /// `loop_episodes` episodes of `f(s_{t-k}, ..., s_t, s'_e)` in `env_id`, s'_e the state the
 /// frozen expert's action reaches from s_t; prints each episode's return (and success steps on
-/// Adroit) and the count of successes (success on > 25 steps, pen > 20, as `d3d eval`).
+/// Adroit) and the count of successes (success on > 25 steps, pen > 20, as `d3d eval`), then
+/// how far the visited states go past the training states in the normalized space.
 fn closed_loop(
     env_id: &str,
     loop_episodes: u64,
     k: usize,
     norm: &Normalizer,
+    train_max: &[f64],
     f: &dyn Fn(&[f32]) -> anyhow::Result<Vec<f32>>,
 ) -> anyhow::Result<()> {
     let mut env = d3d_mujoco::make(env_id, &EnvOptions::default())?;
@@ -191,6 +202,9 @@ fn closed_loop(
         25
     };
     let (mut wins, mut returns) = (0, Vec::new());
+    // per state dim, the largest |normalized value| met; steps with any dim past training's
+    let mut loop_max = vec![0.0f64; train_max.len()];
+    let (mut outside, mut total) = (0usize, 0usize);
     for ep in 0..loop_episodes {
         let mut obs = env.reset(Some(ep))?;
         // a reset arms the twin's step (Adroit refuses a step before one)
@@ -218,6 +232,14 @@ fn closed_loop(
                 .collect();
             let step = env.step(&a)?;
             ret += step.reward;
+            total += 1;
+            let mut out = false;
+            for (j, v) in step.obs.iter().enumerate() {
+                let z = norm.normalize_one(j, *v).abs();
+                loop_max[j] = loop_max[j].max(z);
+                out |= z > train_max[j];
+            }
+            outside += usize::from(out);
             if let Some(s) = step.success {
                 *success.get_or_insert(0) += usize::from(s);
             }
@@ -240,6 +262,18 @@ fn closed_loop(
          episodes a success",
         returns.iter().sum::<f64>() / returns.len().max(1) as f64,
         returns.len()
+    );
+    let mut dims: Vec<usize> = (0..loop_max.len()).collect();
+    dims.sort_by(|i, j| (loop_max[*j] / train_max[*j]).total_cmp(&(loop_max[*i] / train_max[*i])));
+    let worst: Vec<String> = dims[..3.min(dims.len())]
+        .iter()
+        .map(|&j| format!("{j}: {:.2} (training {:.2})", loop_max[j], train_max[j]))
+        .collect();
+    println!(
+        "  states past the training range (|normalized| above training's largest): {:.1}% of \
+         steps; largest |normalized| against training's: {}",
+        100.0 * outside as f64 / total.max(1) as f64,
+        worst.join(", ")
     );
     Ok(())
 }
