@@ -196,11 +196,6 @@ fn closed_loop(
     let mut twin = d3d_mujoco::make(env_id, &EnvOptions::default())?;
     let spec = env.spec().clone();
     let expert = Expert::load(env_id)?;
-    let need = if env_id.starts_with("AdroitHandPen") {
-        20
-    } else {
-        25
-    };
     let (mut wins, mut returns) = (0, Vec::new());
     // per state dim, the largest |normalized value| met; steps with any dim past training's
     let mut loop_max = vec![0.0f64; train_max.len()];
@@ -250,7 +245,8 @@ fn closed_loop(
                 break;
             }
         }
-        wins += usize::from(success.is_some_and(|n| n > need));
+        wins +=
+            usize::from(success.is_some_and(|n| d3d_core::scores::episode_succeeded(env_id, n)));
         returns.push(ret);
         println!(
             "  closed loop, episode {ep}: return {ret:.1}{}",
@@ -264,7 +260,8 @@ fn closed_loop(
         returns.len()
     );
     let mut dims: Vec<usize> = (0..loop_max.len()).collect();
-    dims.sort_by(|i, j| (loop_max[*j] / train_max[*j]).total_cmp(&(loop_max[*i] / train_max[*i])));
+    let ratio = |j: usize| loop_max[j] / train_max[j].max(1e-12);
+    dims.sort_by(|i, j| ratio(*j).total_cmp(&ratio(*i)));
     let worst: Vec<String> = dims[..3.min(dims.len())]
         .iter()
         .map(|&j| format!("{j}: {:.2} (training {:.2})", loop_max[j], train_max[j]))
