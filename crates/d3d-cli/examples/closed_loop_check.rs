@@ -26,7 +26,7 @@ use d3d_mujoco::EnvOptions;
 use d3d_nn::d3d::{D3dModel, DiffusionPlanner};
 #[path = "common/expert.rs"]
 mod expert;
-use expert::Expert;
+use expert::ExpertTwin;
 
 /// The run's planner, recording the pair its last `inverse` call acted on, and acting on an
 /// injected s_{t+1} when one is set.
@@ -132,9 +132,8 @@ fn main() -> anyhow::Result<()> {
     let env_id = model.cfg.env.clone();
     let norm = model.meta.normalizer.clone();
     let mut env = d3d_mujoco::make(&env_id, &EnvOptions::default())?;
-    let mut twin = d3d_mujoco::make(&env_id, &EnvOptions::default())?;
     let spec = env.spec().clone();
-    let expert = Expert::load(&env_id)?;
+    let mut twin = ExpertTwin::new(&env_id)?;
     let mut planner = DiffusionPlanner::new(model);
     planner.action_bounds = Some((spec.action_low.clone(), spec.action_high.clone()));
     let expert_dims = match std::env::var("CLOSED_LOOP_EXPERT_DIMS") {
@@ -179,17 +178,13 @@ fn main() -> anyhow::Result<()> {
     println!("{env_id}, run {}, mode {mode}", run.display());
     for ep in 0..episodes {
         let mut obs = env.reset(Some(ep))?;
-        // a reset arms the twin's step (Adroit refuses a step before one); set_state then
-        // places it at each step
-        twin.reset(Some(ep))?;
+        twin.reset(ep)?;
         agent.reset(&[ep], std::slice::from_ref(&obs))?;
         let (mut ret, mut rows, mut fell) = (0.0, Vec::new(), false);
         // Adroit: the steps whose info["success"] is set
         let mut success_steps = None;
         for _ in 0..spec.max_episode_steps {
-            let a_e = expert.act(&obs, &spec.action_low, &spec.action_high)?;
-            twin.set_state(&env.get_state())?;
-            let s_e = twin.step(&a_e)?.obs;
+            let (a_e, s_e) = twin.next(env.as_ref(), &obs)?;
             agent.planner.inject = (mode == "inverse-expert").then(|| s_e.clone());
             let mut a = match mode {
                 "expert" => a_e.clone(),

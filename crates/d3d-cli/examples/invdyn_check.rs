@@ -21,11 +21,13 @@
 use d3d_core::sequence::{Normalizer, NormalizerKind};
 use d3d_core::MetaValue;
 use d3d_mujoco::EnvOptions;
+use serde::de::value::StrDeserializer;
+use serde::Deserialize;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 #[path = "common/expert.rs"]
 mod expert;
-use expert::Expert;
+use expert::ExpertTwin;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -40,11 +42,11 @@ fn main() -> anyhow::Result<()> {
     let hidden: i64 = std::env::var("INVDYN_CHECK_HIDDEN").map_or(Ok(256), |v| v.parse())?;
     let seed: i64 = std::env::var("INVDYN_CHECK_SEED").map_or(Ok(0), |v| v.parse())?;
     let decay = std::env::var("INVDYN_CHECK_DECAY").is_ok_and(|v| v == "1");
-    let kind = match std::env::var("INVDYN_CHECK_NORMALIZER").as_deref() {
-        Err(_) | Ok("gaussian") => NormalizerKind::Gaussian,
-        Ok("cdf") => NormalizerKind::Cdf,
-        Ok("limits") => NormalizerKind::Limits,
-        Ok(v) => anyhow::bail!("INVDYN_CHECK_NORMALIZER: cdf, gaussian or limits, not {v}"),
+    // the names of D3D's `normalizer` key, read by the same serde derive
+    let kind = match std::env::var("INVDYN_CHECK_NORMALIZER") {
+        Err(_) => NormalizerKind::Gaussian,
+        Ok(v) => NormalizerKind::deserialize(StrDeserializer::<serde::de::value::Error>::new(&v))
+            .map_err(|e| anyhow::anyhow!("INVDYN_CHECK_NORMALIZER: {e}"))?,
     };
     let loop_episodes: u64 = std::env::var("INVDYN_CHECK_EPISODES").map_or(Ok(0), |v| v.parse())?;
     let (ds, _) = d3d_data::read_any(path)?;
@@ -193,32 +195,26 @@ fn closed_loop(
     f: &dyn Fn(&[f32]) -> anyhow::Result<Vec<f32>>,
 ) -> anyhow::Result<()> {
     let mut env = d3d_mujoco::make(env_id, &EnvOptions::default())?;
-    let mut twin = d3d_mujoco::make(env_id, &EnvOptions::default())?;
     let spec = env.spec().clone();
-    let expert = Expert::load(env_id)?;
+    let mut twin = ExpertTwin::new(env_id)?;
     let (mut wins, mut returns) = (0, Vec::new());
     // per state dim, the largest |normalized value| met; steps with any dim past training's
     let mut loop_max = vec![0.0f64; train_max.len()];
     let (mut outside, mut total) = (0usize, 0usize);
     for ep in 0..loop_episodes {
         let mut obs = env.reset(Some(ep))?;
-        // a reset arms the twin's step (Adroit refuses a step before one)
-        twin.reset(Some(ep))?;
-        // s_{t-k}, ..., s_t, the first state repeated before the episode's start
-        let mut hist = vec![obs.clone(); k + 1];
+        twin.reset(ep)?;
+        // s_{t-k}, ..., s_t normalized, the first state repeated before the episode's start
+        let mut hist = vec![norm.normalize(&obs); k + 1];
         let (mut ret, mut success) = (0.0, None);
         for _ in 0..spec.max_episode_steps {
-            let a_e = expert.act(&obs, &spec.action_low, &spec.action_high)?;
-            twin.set_state(&env.get_state())?;
-            let s_e = twin.step(&a_e)?.obs;
+            let (_, s_e) = twin.next(env.as_ref(), &obs)?;
+            let s_e = norm.normalize(&s_e);
             let x: Vec<f32> = hist
                 .iter()
                 .chain([&s_e])
-                .flat_map(|s| {
-                    s.iter()
-                        .enumerate()
-                        .map(|(j, v)| norm.normalize_one(j, *v) as f32)
-                })
+                .flatten()
+                .map(|v| *v as f32)
                 .collect();
             let a: Vec<f32> = f(&x)?
                 .iter()
@@ -228,11 +224,11 @@ fn closed_loop(
             let step = env.step(&a)?;
             ret += step.reward;
             total += 1;
+            let z = norm.normalize(&step.obs);
             let mut out = false;
-            for (j, v) in step.obs.iter().enumerate() {
-                let z = norm.normalize_one(j, *v).abs();
-                loop_max[j] = loop_max[j].max(z);
-                out |= z > train_max[j];
+            for (j, v) in z.iter().enumerate() {
+                loop_max[j] = loop_max[j].max(v.abs());
+                out |= v.abs() > train_max[j];
             }
             outside += usize::from(out);
             if let Some(s) = step.success {
@@ -240,7 +236,7 @@ fn closed_loop(
             }
             obs = step.obs;
             hist.remove(0);
-            hist.push(obs.clone());
+            hist.push(z);
             if step.terminated || step.truncated {
                 break;
             }
