@@ -13,10 +13,10 @@
 # Usage: scripts/deps.sh [build|test|cuda|python]   (python: maturin in .deps/maturin; cuda: .deps/libtorch-cuda, the full torch==2.13.0
 #                                       with its CUDA wheels, for `make build-cuda`)
 #        scripts/deps.sh [build|test]   (test also makes .deps/pyref, the test/bench-only Python
-#                                       reference: Gymnasium, minari, h5py and the full
-#                                       torch==2.13.0 (with its CUDA wheels, ~4 GB) so PyTorch can
-#                                       run the reference networks; the light .deps/torch venv
-#                                       only supplies libtorch and cannot `import torch`)
+#                                       reference: Gymnasium, minari, h5py and PyTorch, so it can
+#                                       run the reference networks: the light .deps/torch venv's
+#                                       torch, which cannot `import torch` alone, with the CUDA
+#                                       libraries its libtorch_cuda links, ~2 GB)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -148,13 +148,40 @@ fi
 if [ "$what" = test ]; then
     RV=$DEPS/pyref
     if [ ! -e "$RV/.done" ]; then
-        # Measured 2026-12-18: 7.6 GiB at the peak (wheels unpacked beside the venv), 4.9 after.
-        need_space 8 "the test-only Python reference (.deps/pyref, with the full torch)"
-        log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py, full torch) into $RV"
+        # PyTorch here is the light venv's torch (a .pth puts its site-packages on pyref's path,
+        # so the 1.2 GB wheel is not unpacked twice) plus the CUDA libraries its libtorch_cuda
+        # links, which `import torch` loads even on a CPU: torch's own Linux requirements but
+        # triton (a GPU compiler, 0.7 GB, never imported here), one pip call each so that at
+        # most one big wheel waits unpacked beside the venv. Measured: 3.2 GiB after, 3.3 at the
+        # peak (pip's full install of torch==2.13.0: 4.9 and 7.6).
+        need_space 5 "the test-only Python reference (.deps/pyref, PyTorch's CUDA libraries)"
+        log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py, PyTorch's libraries) into $RV"
         rm -rf "$RV"
         "$PY" -m venv "$RV"
+        tsite=$("$TV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+        rsite=$("$RV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+        echo "$tsite" > "$rsite/d3d-light-torch.pth"
+        # torch's requirements from its metadata, those of this platform, one per line
+        # (pip's vendored packaging evaluates the markers)
+        reqs=$("$RV/bin/python" - <<'PY'
+from importlib.metadata import distribution
+from pip._vendor.packaging.requirements import Requirement
+for line in distribution("torch").requires or []:
+    req = Requirement(line)
+    if req.marker is not None and not req.marker.evaluate({"extra": ""}):
+        continue
+    if req.name in ("triton", "setuptools"):
+        continue
+    print(str(req).split(";")[0].strip())
+PY
+)
         "$RV/bin/pip" install -q gymnasium==1.4.0 gymnasium-robotics==1.4.2 mujoco==3.17.0 \
-            h5py minari numpy torch==2.13.0 >&2
+            h5py minari numpy >&2
+        while IFS= read -r req; do
+            [ -n "$req" ] && "$RV/bin/pip" install -q --no-warn-conflicts "$req" >&2
+        done <<< "$reqs"
+        "$RV/bin/python" -c 'import torch; torch.nn.Conv1d(3, 4, 3)(torch.zeros(1, 3, 8))' \
+            || { log "error: torch does not import in $RV"; exit 1; }
         touch "$RV/.done"
     fi
     # the Python package's tests (make test: scripts/python.sh test)
