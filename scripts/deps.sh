@@ -28,6 +28,9 @@ PY=${PYTHON:-python3}
 
 log() { printf '[deps] %s\n' "$*" >&2; }
 
+# the site-packages folder of the venv $1
+site_packages() { "$1/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])'; }
+
 # Before a pip install of several GB: stop with one line if the disk cannot hold it, instead of
 # pip failing halfway ("No space left on device") with a half-made venv. $1: GiB needed, $2: what.
 # pip unpacks under $TMPDIR, so both its file system and .deps/'s must have the room.
@@ -123,7 +126,7 @@ if [ ! -e "$TV/.done" ]; then
 fi
 # a stable path for LIBTORCH (tch's build) and the binaries' rpath
 if [ ! -e "$DEPS/libtorch/lib/libtorch_cpu.so" ]; then
-    site=$("$TV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+    site=$(site_packages "$TV")
     ln -sfn "$site/torch" "$DEPS/libtorch"
 fi
 
@@ -139,7 +142,7 @@ if [ "$what" = cuda ]; then
         touch "$CV/.done"
     fi
     if [ ! -e "$DEPS/libtorch-cuda/lib/libtorch_cuda.so" ]; then
-        site=$("$CV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+        site=$(site_packages "$CV")
         ln -sfn "$site/torch" "$DEPS/libtorch-cuda"
     fi
 fi
@@ -158,8 +161,8 @@ if [ "$what" = test ]; then
         log "installing the Python reference (gymnasium, gymnasium-robotics, mujoco, minari, h5py, PyTorch's libraries) into $RV"
         rm -rf "$RV"
         "$PY" -m venv "$RV"
-        tsite=$("$TV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
-        rsite=$("$RV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+        tsite=$(site_packages "$TV")
+        rsite=$(site_packages "$RV")
         echo "$tsite" > "$rsite/d3d-light-torch.pth"
         # torch's requirements from its metadata, those of this platform, one per line
         # (pip's vendored packaging evaluates the markers)
@@ -175,7 +178,8 @@ for line in distribution("torch").requires or []:
     print(str(req).split(";")[0].strip())
 PY
 )
-        "$RV/bin/pip" install -q gymnasium==1.4.0 gymnasium-robotics==1.4.2 mujoco==3.17.0 \
+        # --no-warn-conflicts: torch is on the path already, its requirements come next
+        "$RV/bin/pip" install -q --no-warn-conflicts gymnasium==1.4.0 gymnasium-robotics==1.4.2 mujoco==3.17.0 \
             h5py minari numpy >&2
         while IFS= read -r req; do
             [ -n "$req" ] && "$RV/bin/pip" install -q --no-warn-conflicts "$req" >&2
